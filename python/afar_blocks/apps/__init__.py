@@ -1,0 +1,1 @@
+"""The command-line programs' code; ``apps/afar_*`` are thin launchers that call ``main()`` here."""

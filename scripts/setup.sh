@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# One set-up path for a bare Debian 12 machine: Debian packages (GNU Radio 3.10 and the scientific stack),
+# then .venv from the system interpreter with --system-site-packages, then the pinned PyPI packages
+# without their dependencies. Idempotent: run it as often as you like; it only installs what is missing.
+set -euo pipefail
+here=$(cd "$(dirname "$0")/.." && pwd)
+cd "$here"
+
+DEBS=(gnuradio gnuradio-dev cmake g++ make pkg-config
+      python3-venv python3-pip python3-numpy python3-scipy python3-sklearn python3-zmq python3-matplotlib
+      python3-pytest python3-pytest-timeout python3-hypothesis python3-joblib python3-jsonschema python3-lxml
+      python3-psutil)
+
+missing=()
+for p in "${DEBS[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing Debian packages: ${missing[*]}"
+  SUDO=""
+  if [ "$(id -u)" -ne 0 ]; then
+    command -v sudo >/dev/null || { echo "setup: need root or sudo to install ${missing[*]}" >&2; exit 1; }
+    SUDO=sudo
+  fi
+  export DEBIAN_FRONTEND=noninteractive
+  $SUDO apt-get update -q
+  $SUDO apt-get install -y -q --no-install-recommends "${missing[@]}"
+fi
+
+SYSPY=/usr/bin/python3
+"$SYSPY" -c "from gnuradio import gr; assert gr.version().startswith('3.10'), gr.version()" \
+  || { echo "setup: GNU Radio 3.10 does not import in $SYSPY" >&2; exit 1; }
+
+if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c "import gnuradio" 2>/dev/null; then
+  rm -rf .venv
+  "$SYSPY" -m venv --system-site-packages .venv
+fi
+.venv/bin/python -m pip install -q --no-deps --no-build-isolation -r requirements.txt
+
+# The package is used from the source tree: a .pth file puts python/ on the path of the venv.
+site=$(.venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+echo "$here/python" > "$site/gr_afar_dev.pth"
+
+# Every app gets a wrapper in .venv/bin that runs it with the venv's interpreter.
+for app in apps/afar_*; do
+  [ -f "$app" ] || continue
+  name=$(basename "$app")
+  printf '#!/bin/sh\nexec "%s/.venv/bin/python" "%s/%s" "$@"\n' "$here" "$here" "$app" > ".venv/bin/$name"
+  chmod +x ".venv/bin/$name"
+done
+
+# Guard: numpy must be Debian's, and GNU Radio, pymavlink and sigmf must import from the venv.
+.venv/bin/python - <<'PY'
+import numpy, sys
+assert numpy.__file__.startswith("/usr/lib/python3/dist-packages"), f"numpy from {numpy.__file__}: not Debian's"
+from gnuradio import gr, digital, blocks, channels, filter  # noqa: F401
+import pymavlink, sigmf, sklearn, scipy, zmq, matplotlib  # noqa: F401
+import afar_blocks.core  # noqa: F401
+print(f"setup: ok (GNU Radio {gr.version()}, numpy {numpy.__version__}, python {sys.version.split()[0]})")
+PY
