@@ -17,6 +17,11 @@ KEYS = {
     "target": ("lat", "lon", "alt_m", "heading_deg", "speed_mps", "reason"),
     "command": ("action", "alt_m"),
     "estimate": ("t_mission", "lat", "lon", "sigma_m", "mark"),
+    # a radio-map snapshot for monitors: box = {lat_min, lat_max, lon_min, lon_max}; mu and sigma are lists of
+    # rows (south to north) of a coarse grid over that box, in dB (mu may be a posterior density instead:
+    # then "quantity" says so)
+    "map": ("t_mission", "box", "mu", "sigma"),
+    "status": ("t", "source", "event"),
 }
 
 COMMAND_ACTIONS = ("guided", "arm", "disarm", "takeoff", "hold", "rtl", "land")

@@ -1,0 +1,62 @@
+"""The Cramér-Rao bound: it scales as the physics says, and an efficient estimator reaches it."""
+import numpy as np
+from scipy.optimize import least_squares
+
+from afar_blocks.core import bound
+
+
+def _circle(n=40, r=60.0, h=40.0):
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return r * np.cos(a), r * np.sin(a), np.full(n, h)
+
+
+def test_bound_scales_with_noise_and_samples():
+    e, n, h = _circle()
+    kw = dict(exponent=2.0, corr_m=1e-6, sigma_w_db=0.0)
+    b1 = bound.position_crlb(e, n, h, 5.0, -3.0, sigma_s_db=1.0, **kw)
+    b2 = bound.position_crlb(e, n, h, 5.0, -3.0, sigma_s_db=2.0, **kw)
+    assert np.isfinite(b1) and abs(b2 / b1 - 2.0) < 1e-6  # linear in the noise std
+    # white errors: four times the samples on the same circle halves the bound
+    e4, n4, h4 = _circle(160)
+    b4 = bound.position_crlb(e4, n4, h4, 5.0, -3.0, sigma_s_db=1.0, **kw)
+    assert abs(b1 / b4 - 2.0) < 0.05
+    # correlated shadowing: densifying the same path helps much less than independent samples would
+    kwc = dict(exponent=2.0, corr_m=50.0, sigma_w_db=0.0)
+    c1 = bound.position_crlb(e, n, h, 5.0, -3.0, sigma_s_db=1.0, **kwc)
+    c4 = bound.position_crlb(e4, n4, h4, 5.0, -3.0, sigma_s_db=1.0, **kwc)
+    assert c1 / c4 < 1.3
+    assert bound.position_crlb(e[:3], n[:3], h[:3], 0, 0, sigma_s_db=1, exponent=2, corr_m=1) == float("inf")
+
+
+def test_ml_estimator_reaches_the_bound():
+    """Small noise: the ML estimate of (x, y, P0, n) is efficient, so its RMS error over many draws matches the
+    bound; 400 draws give the RMS to about +-3.5 % (1/sqrt(2*400)), so +-15 % covers it with margin."""
+    rng = np.random.default_rng(7)
+    # a 6 x 6 grid of samples 40 m apart at 40 m altitude, the transmitter off-centre
+    g = np.arange(6) * 40.0 - 100.0
+    e, n = (v.ravel() for v in np.meshgrid(g, g))
+    h = np.full(e.size, 40.0)
+    tx = np.array([12.0, -8.0])
+    sig = 0.3
+    cov = bound.shadowing_covariance(e, n, sig, 30.0)
+    chol = np.linalg.cholesky(cov)
+    crlb = bound.position_crlb(e, n, h, *tx, exponent=2.0, sigma_s_db=sig, corr_m=30.0)
+
+    def mean(theta):
+        d = np.sqrt((e - theta[0]) ** 2 + (n - theta[1]) ** 2 + (h - 1.5) ** 2)
+        return theta[2] - 10 * theta[3] * np.log10(d)
+
+    truth = np.array([*tx, -30.0, 2.0])
+    errs = []
+    for _ in range(400):
+        y = mean(truth) + chol @ rng.standard_normal(e.size)
+        fit = least_squares(lambda th: np.linalg.solve(chol, mean(th) - y), truth + [3, -3, 1, 0.1])
+        errs.append(np.hypot(*(fit.x[:2] - tx)))
+    rms = np.sqrt(np.mean(np.square(errs)))
+    assert abs(rms / crlb - 1.0) < 0.15, (rms, crlb)
+
+
+def test_bin_path():
+    t = np.arange(0, 10, 1 / 30)
+    e, n, h, c = bound.bin_path(t, t, 2 * t, np.full(t.size, 40.0), 1.0)
+    assert e.size == 10 and np.all(c == 30) and np.allclose(n, 2 * e)
