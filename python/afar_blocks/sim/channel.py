@@ -1,0 +1,367 @@
+"""The radio channel between the rover and the drone, calibrated on the real AFAR flight records.
+
+Everything the twin needs to know about the link, in one place and in dB, for any number of drone positions
+at once (numpy arrays, ENU metres of ``AFAR_FIELD.frame``):
+
+- log-distance path loss on the 3-D distance: ``link_db - 10 * exponent * log10(d)``, where ``link_db`` is the
+  Ec/N0 (dB, pilot power over the noise in the 125 kHz chip bandwidth) at 1 m: the per-flight link budget;
+- the elevation pattern of the two vertical antennas (a half-wave-dipole shape, null straight up, scaled by
+  ``pattern.weight`` and floored at ``pattern.null_floor_db``); the drone's side is taken in its body frame, so
+  that its yaw, pitch and roll tilt the null;
+- a two-ray ground reflection (Fresnel coefficient of a vertical-polarised wave on soil, reduced by roughness);
+- correlated shadowing: a Gaussian random field over the drone's horizontal position, exponential covariance
+  ``std_db**2 * exp(-r / corr_m)`` (Gudmundson), drawn once per seed on a periodic grid by circulant embedding
+  and interpolated bilinearly, so a revisit sees the same value; optionally mapped to the empirical marginal
+  of the records (their deep fades) by a Gaussian copula;
+- fast fading (the reading-to-reading spread): Gaussian in dB, correlated in time at hover and decorrelating
+  with the distance flown;
+- the drone's heading relative to the bearing of the rover (body shadowing): a first/second harmonic in dB;
+- the receiver: thermal noise at ``noise_dbfs`` per complex sample, I/Q clipping at full scale (saturation),
+  a per-flight power offset of ``power_db`` (uncalibrated, tens of dB), the B210's oscillator error (+-2 ppm:
+  carrier offset and sample-clock offset from the same crystal), Doppler.
+
+All random draws come from one ``numpy.random.Generator`` seeded by ``seed``: the same seed gives the same
+flight (offset, CFO, shadowing field, fading). Parameters live in ``afar_channel.json`` beside this file,
+written by ``bench/calibrate_twin.py``; :func:`load_params` reads it and applies overrides.
+"""
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.field import AFAR_FIELD
+
+C_LIGHT = 299_792_458.0
+PARAMS_PATH = Path(__file__).with_name("afar_channel.json")
+
+# Physical defaults, used where the JSON is silent (the calibration overwrites the fitted ones).
+DEFAULTS = {
+    "carrier_hz": 3.24e9,
+    "samp_rate": 2e6,
+    "chip_rate": 125e3,
+    "rover_height_m": 1.5,
+    "path_loss": {"exponent": 2.5, "link_db_mean": 120.0, "link_db_std": 6.0},
+    "pattern": {"weight": 1.0, "null_floor_db": -20.0},
+    "ground": {"eps_r": 15.0, "roughness_m": 0.05, "enabled": True},
+    "shadowing": {"std_db": 9.0, "corr_m": 30.0, "grid_m": 2.5, "grid_n": 512, "marginal": None},
+    "fast_fading": {"std_db": 1.5, "tau_s": 0.3, "corr_m": 0.05},
+    "yaw": {"harmonics": [[0.0, 0.0], [0.0, 0.0]]},
+    "receiver": {"noise_dbfs": -30.0, "clip": 1.0, "power_offset_db_mean": 0.0, "power_offset_db_std": 10.0,
+                 "rx_gain_db": 0.0, "ppm_max": 2.0},
+    "sounder": {},
+}
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in (over or {}).items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def load_params(path=None, overrides: dict | None = None) -> dict:
+    """The channel parameters: DEFAULTS, then the JSON file (``afar_channel.json`` unless ``path``; a missing
+    default file is allowed, a missing given file is not), then ``overrides`` (nested dicts merge, so
+    ``{"shadowing": {"std_db": 0}}`` changes only that value)."""
+    params = copy.deepcopy(DEFAULTS)
+    p = PARAMS_PATH if path is None else Path(path)
+    if p.is_file():
+        try:
+            params = _merge(params, json.loads(p.read_text()))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{p}: not valid JSON ({exc})") from exc
+    elif path is not None:
+        raise ValueError(f"{p}: no such channel parameter file")
+    return _merge(params, overrides or {})
+
+
+def dipole_db(el_rad):
+    """Power gain (dB, 0 at the horizon) of a vertical half-wave dipole at elevation ``el_rad``: its null is
+    straight up (and down). Clipped at -60 dB."""
+    el = np.asarray(el_rad, float)
+    c = np.maximum(np.cos(el), 1e-9)
+    g = np.abs(np.cos(0.5 * np.pi * np.sin(el))) / c
+    return 20.0 * np.log10(np.maximum(g, 1e-3))
+
+
+class GaussianField:
+    """A stationary Gaussian random field over the plane with exponential covariance
+    ``std**2 * exp(-r / corr_m)``, drawn on a periodic ``n x n`` grid of spacing ``grid_m`` by circulant
+    embedding (exact covariance at the nodes, up to the period ``n * grid_m``, which is many correlation
+    distances) and interpolated bilinearly. Evaluation is O(1) per point and consistent: the same place
+    always gets the same value. ``values2`` is a second field, independent of the first (the imaginary part
+    of the same draw)."""
+
+    def __init__(self, std: float, corr_m: float, rng: np.random.Generator, grid_m: float = 2.5, n: int = 512,
+                 origin=(0.0, 0.0)):
+        self.std = float(std)
+        self.corr_m = float(corr_m)
+        self.grid_m = float(grid_m)
+        self.n = int(n)
+        self.origin = (float(origin[0]), float(origin[1]))
+        if self.std <= 0 or self.corr_m <= 0:
+            self._z = np.zeros((2, self.n, self.n))
+            return
+        k = np.arange(self.n)
+        k = np.minimum(k, self.n - k) * self.grid_m  # distance on the torus
+        r = np.hypot(k[:, None], k[None, :])
+        cov = np.exp(-r / self.corr_m)
+        lam = np.fft.fft2(cov).real
+        lam = np.maximum(lam, 0.0)  # tiny negative eigenvalues from the periodic wrap
+        w = rng.standard_normal((self.n, self.n)) + 1j * rng.standard_normal((self.n, self.n))
+        z = np.fft.fft2(np.sqrt(lam / (self.n * self.n)) * w)
+        self._z = np.stack([z.real, z.imag])  # two independent unit-variance fields
+
+    def _eval(self, which: int, e, n):
+        e = np.asarray(e, float)
+        n = np.asarray(n, float)
+        x = (e - self.origin[0]) / self.grid_m
+        y = (n - self.origin[1]) / self.grid_m
+        x0 = np.floor(x)
+        y0 = np.floor(y)
+        fx = x - x0
+        fy = y - y0
+        i0 = x0.astype(np.int64) % self.n
+        j0 = y0.astype(np.int64) % self.n
+        i1 = (i0 + 1) % self.n
+        j1 = (j0 + 1) % self.n
+        z = self._z[which]
+        v = ((1 - fx) * (1 - fy) * z[i0, j0] + fx * (1 - fy) * z[i1, j0]
+             + (1 - fx) * fy * z[i0, j1] + fx * fy * z[i1, j1])
+        return v
+
+    def unit(self, e, n):
+        """The unit-variance field at (e, n)."""
+        return self._eval(0, e, n)
+
+    def values(self, e, n):
+        return self.std * self._eval(0, e, n)
+
+    def values2(self, e, n):
+        return self.std * self._eval(1, e, n)
+
+
+def _norm_cdf(z):
+    from scipy.special import ndtr
+    return ndtr(z)
+
+
+@dataclass
+class FlightDraw:
+    """What is drawn once per flight: the link budget, the power offset, the oscillator error."""
+
+    link_db: float
+    power_offset_db: float
+    ppm: float
+    cfo_hz: float
+    delay0_samples: float
+    phase0: float
+
+
+class AfarChannel:
+    """The rover-to-drone channel of one simulated flight.
+
+    ``rover``: (east, north) metres in ``frame`` (or use :meth:`from_latlon`); ``params``: a dict from
+    :func:`load_params` (default: the calibrated JSON), or a path; ``overrides``: nested dict merged on top;
+    ``seed``: int or Generator. Per-flight values (``link_db``, ``power_offset_db``, ``ppm``) are drawn from
+    the fitted spread unless given. Every method takes arrays (ENU metres, degrees for angles)."""
+
+    def __init__(self, rover=(0.0, 0.0), params=None, *, overrides: dict | None = None, seed=0,
+                 frame=None, link_db: float | None = None, power_offset_db: float | None = None,
+                 ppm: float | None = None):
+        if params is None or isinstance(params, (str, Path)):
+            params = load_params(params, overrides)
+        else:
+            params = _merge(_merge(DEFAULTS, params), overrides or {})
+        self.params = params
+        self.frame = AFAR_FIELD.frame if frame is None else frame
+        self.rover = (float(rover[0]), float(rover[1]))
+        self.rover_h = float(params["rover_height_m"])
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.seed = seed
+        self.carrier_hz = float(params["carrier_hz"])
+        self.samp_rate = float(params["samp_rate"])
+        self.wavelength = C_LIGHT / self.carrier_hz
+        pl = params["path_loss"]
+        rx = params["receiver"]
+        rng = self.rng
+        # Draw in a fixed order so that a given seed always gives the same flight.
+        u_link, u_off, u_ppm, u_d0, u_ph = rng.standard_normal(), rng.standard_normal(), rng.uniform(-1, 1), \
+            rng.uniform(), rng.uniform()
+        if link_db is None:
+            link_db = pl["link_db_mean"] + pl["link_db_std"] * u_link
+        if power_offset_db is None:
+            power_offset_db = rx["power_offset_db_mean"] + rx["power_offset_db_std"] * u_off
+        if ppm is None:
+            ppm = rx["ppm_max"] * u_ppm
+        self.draw = FlightDraw(link_db=float(link_db), power_offset_db=float(power_offset_db), ppm=float(ppm),
+                               cfo_hz=float(ppm) * 1e-6 * self.carrier_hz,
+                               delay0_samples=float(u_d0) * 65520.0, phase0=2 * np.pi * float(u_ph))
+        sh = params["shadowing"]
+        self.shadow = GaussianField(sh["std_db"], sh["corr_m"], rng, sh.get("grid_m", 2.5), sh.get("grid_n", 512),
+                                    origin=(self.rover[0] - 0.5 * sh.get("grid_n", 512) * sh.get("grid_m", 2.5),
+                                            self.rover[1] - 0.5 * sh.get("grid_n", 512) * sh.get("grid_m", 2.5)))
+        marg = sh.get("marginal")
+        self._marg = None
+        if marg:
+            p = np.asarray(marg["p"], float)
+            q = np.asarray(marg["q"], float)
+            self._marg = (p, q)
+        self.fast_seed = int(rng.integers(2**63 - 1))
+
+    @classmethod
+    def from_latlon(cls, lat: float, lon: float, **kw):
+        frame = kw.get("frame") or AFAR_FIELD.frame
+        e, n = frame.to_en(lat, lon)
+        return cls((float(e), float(n)), **kw)
+
+    # --- the parts, each in dB -----------------------------------------------------------------------------
+    def geometry(self, e, n, alt):
+        """Horizontal distance, 3-D distance and elevation angle (rad) of the drone seen from the rover."""
+        de = np.asarray(e, float) - self.rover[0]
+        dn = np.asarray(n, float) - self.rover[1]
+        dz = np.asarray(alt, float) - self.rover_h
+        hd = np.hypot(de, dn)
+        d3 = np.maximum(np.hypot(hd, dz), 1.0)
+        el = np.arctan2(dz, hd)
+        return hd, d3, el
+
+    def path_loss_db(self, d3):
+        return -10.0 * self.params["path_loss"]["exponent"] * np.log10(np.maximum(d3, 1.0))
+
+    def pattern_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """Both antennas' elevation patterns: the rover's in the earth frame, the drone's in its body frame
+        (pitch and roll tilt it), each weight/2 times a dipole's, floored at null_floor_db."""
+        pp = self.params["pattern"]
+        w = float(pp["weight"])
+        floor = float(pp["null_floor_db"])
+        de = np.asarray(e, float) - self.rover[0]
+        dn = np.asarray(n, float) - self.rover[1]
+        dz = np.asarray(alt, float) - self.rover_h
+        hd = np.hypot(de, dn)
+        el_r = np.arctan2(dz, hd)
+        # unit vector from the drone to the rover, ENU
+        d = np.maximum(np.sqrt(de * de + dn * dn + dz * dz), 1e-6)
+        ux, uy, uz = -de / d, -dn / d, -dz / d
+        # body down axis in ENU after yaw (from north, clockwise), pitch (nose up) and roll (right wing down)
+        p = np.radians(np.asarray(pitch_deg, float))
+        r = np.radians(np.asarray(roll_deg, float))
+        y = np.radians(np.asarray(yaw_deg, float))
+        # Body up axis in ENU: earth-up rotated by pitch (nose up) about the right wing, then by roll (right
+        # wing down) about the nose: up = cos(r) (cos(p) z - sin(p) fwd) + sin(r) right.
+        fx, fy = np.sin(y), np.cos(y)           # nose direction (yaw clockwise from north)
+        rx_, ry_ = np.cos(y), -np.sin(y)        # right wing
+        cu = np.cos(p) * np.cos(r)
+        bx = -np.sin(p) * np.cos(r) * fx + np.sin(r) * rx_
+        by = -np.sin(p) * np.cos(r) * fy + np.sin(r) * ry_
+        cos_up = ux * bx + uy * by + uz * cu   # cosine between body-up and the direction to the rover
+        el_d = np.arcsin(np.clip(-cos_up, -1.0, 1.0))  # elevation of the rover below the body's horizon
+        g = 0.5 * w * (np.maximum(dipole_db(el_r), floor) + np.maximum(dipole_db(el_d), floor))
+        return g
+
+    def ground_db(self, hd, alt):
+        """Two-ray interference (dB, relative to the direct ray alone) for a vertical-polarised wave."""
+        gp = self.params["ground"]
+        if not gp.get("enabled", True):
+            return np.zeros(np.broadcast(np.asarray(hd), np.asarray(alt)).shape)
+        hd = np.asarray(hd, float)
+        ht = np.maximum(np.asarray(alt, float), 0.1)
+        hr = self.rover_h
+        d1 = np.sqrt(hd * hd + (ht - hr) ** 2)
+        d2 = np.sqrt(hd * hd + (ht + hr) ** 2)
+        sin_psi = (ht + hr) / np.maximum(d2, 1e-9)
+        cos2 = 1.0 - sin_psi ** 2
+        er = float(gp["eps_r"])
+        root = np.sqrt(er - cos2)
+        gam = (er * sin_psi - root) / (er * sin_psi + root)
+        k = 2 * np.pi / self.wavelength
+        rough = np.exp(-2.0 * (k * float(gp["roughness_m"]) * sin_psi) ** 2)
+        ratio = gam * rough * d1 / np.maximum(d2, 1e-9)
+        a = np.abs(1.0 + ratio * np.exp(-1j * k * (d2 - d1)))
+        return 20.0 * np.log10(np.maximum(a, 1e-3))
+
+    def yaw_db(self, e, n, yaw_deg):
+        """Gain (dB) from the drone's heading relative to the bearing to the rover (body blockage)."""
+        hs = self.params["yaw"]["harmonics"]
+        bearing = np.arctan2(self.rover[0] - np.asarray(e, float), self.rover[1] - np.asarray(n, float))
+        phi = bearing - np.radians(np.asarray(yaw_deg, float))
+        g = np.zeros(np.broadcast(phi).shape)
+        for k, (a, b) in enumerate(hs, start=1):
+            g = g + a * np.cos(k * phi) + b * np.sin(k * phi)
+        return g
+
+    def shadowing_db(self, e, n):
+        """The correlated shadowing at the drone's horizontal position (same value on a revisit)."""
+        if self._marg is None:
+            return self.shadow.values(e, n)
+        z = self.shadow.unit(e, n)
+        p, q = self._marg
+        return self.shadow.std * np.interp(_norm_cdf(z), p, q)
+
+    def mean_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """Ec/N0 (dB) without shadowing or fast fading: path loss, patterns, ground reflection, heading."""
+        hd, d3, _ = self.geometry(e, n, alt)
+        return (self.draw.link_db + self.path_loss_db(d3) + self.pattern_db(e, n, alt, yaw_deg, pitch_deg, roll_deg)
+                + self.ground_db(hd, alt) + self.yaw_db(e, n, yaw_deg))
+
+    def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """Ec/N0 (dB) of the pilot at the drone, before the receiver (no fast fading)."""
+        return self.mean_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.shadowing_db(e, n)
+
+    def fast_fading_db(self, t, e, n, rng: np.random.Generator | None = None):
+        """Fast fading (dB) at reading times ``t`` along a path: an AR(1) in time (correlation time tau_s,
+        for a hovering drone) mixed with white fading as the drone moves (weight exp(-step / corr_m)).
+        Deterministic for the channel's seed unless ``rng`` is given."""
+        ff = self.params["fast_fading"]
+        t = np.asarray(t, float)
+        if t.size == 0 or ff["std_db"] <= 0:
+            return np.zeros(t.shape)
+        rng = np.random.default_rng(self.fast_seed) if rng is None else rng
+        from scipy.signal import lfilter
+        dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if t.size > 1 else 0.03276))
+        dt = np.maximum(dt, 1e-6)
+        step = np.hypot(np.diff(np.asarray(e, float), prepend=e[0]), np.diff(np.asarray(n, float), prepend=n[0]))
+        rho = float(np.exp(-np.median(dt) / max(ff["tau_s"], 1e-6)))
+        z1 = rng.standard_normal(t.size)
+        z2 = rng.standard_normal(t.size)
+        a = lfilter([np.sqrt(1 - rho * rho)], [1.0, -rho], z1)
+        a[0] = z1[0]
+        c = np.exp(-step / max(ff["corr_m"], 1e-6))
+        return ff["std_db"] * (np.sqrt(c) * a + np.sqrt(1.0 - c) * z2)
+
+    def doppler_hz(self, t, e, n, alt):
+        """Doppler shift (Hz) along a path sampled at times t: -(d range / dt) / wavelength."""
+        _, d3, _ = self.geometry(e, n, alt)
+        t = np.asarray(t, float)
+        if t.size < 2:
+            return np.zeros(t.shape)
+        return -np.gradient(d3, t) / self.wavelength
+
+    def delay_samples(self, t, e, n, alt, period: int = 65520):
+        """Code phase (samples, fractional, within the period) of the pilot's arrival: the flight's start
+        phase, the propagation delay and the drift from the sample-clock offset (same crystal as the
+        carrier: ppm)."""
+        _, d3, _ = self.geometry(e, n, alt)
+        t = np.asarray(t, float)
+        tau = self.draw.delay0_samples + d3 / C_LIGHT * self.samp_rate + self.draw.ppm * 1e-6 * self.samp_rate * t
+        return np.mod(tau, period)
+
+    # --- the receiver ------------------------------------------------------------------------------------------
+    @property
+    def noise_dbfs(self) -> float:
+        return float(self.params["receiver"]["noise_dbfs"])
+
+    def describe(self) -> dict:
+        """The flight's drawn values and the main parameters (for logs)."""
+        d = self.draw
+        return {"rover_e": self.rover[0], "rover_n": self.rover[1], "link_db": d.link_db,
+                "power_offset_db": d.power_offset_db, "ppm": d.ppm, "cfo_hz": d.cfo_hz,
+                "shadow_std_db": self.shadow.std, "shadow_corr_m": self.shadow.corr_m,
+                "exponent": self.params["path_loss"]["exponent"]}
