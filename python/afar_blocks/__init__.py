@@ -4,6 +4,8 @@ The GNU Radio blocks are imported lazily (``afar_blocks.pn_sounder`` and so on),
 and ``afar_blocks.sim`` stay usable without loading GNU Radio.
 """
 import importlib
+import sys
+import types
 
 __version__ = "0.1.0"
 
@@ -27,6 +29,21 @@ def __getattr__(name):
         mod = importlib.import_module(f".{_BLOCKS[name]}", __name__)
         return getattr(mod, name)
     raise AttributeError(f"module 'afar_blocks' has no attribute {name!r}")
+
+
+class _Package(types.ModuleType):
+    """Python's import system binds a freshly imported submodule as an attribute of its package, which would
+    turn ``afar_blocks.pn_source`` into the module ``pn_source.py`` as soon as it is imported (a second
+    ``afar_blocks.pn_source(...)``, as GRC generates for two such blocks, would then fail): for block names,
+    the block class is bound instead of its module."""
+
+    def __setattr__(self, name, value):
+        if name in _BLOCKS and isinstance(value, types.ModuleType) and hasattr(value, name):
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __dir__():
