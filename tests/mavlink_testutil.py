@@ -1,0 +1,256 @@
+"""Helpers for the MAVLink tests: waiting on callbacks, the emulator as a process, a raw MAVLink peer.
+
+Everything goes over real sockets on 127.0.0.1 and real MAVLink bytes; nothing is mocked.
+"""
+from __future__ import annotations
+
+import re
+import select
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from afar_blocks.core.mavlink_transport import mavlink2 as M, new_mavlink, pack, parse_connection
+
+REPO = Path(__file__).resolve().parents[1]
+PY = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
+
+
+def wait_until(pred, timeout: float, poll: float = 0.005) -> bool:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
+class Recorder:
+    """Collects a bridge's status and telemetry dicts (thread-safe)."""
+
+    FINAL_TARGET = ("sent", "clipped", "refused", "superseded", "blocked", "invalid")
+
+    def __init__(self):
+        self.status = []
+        self.telemetry = []
+        self.by_id = {}
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(self._lock)
+
+    def on_status(self, st):
+        with self._cv:
+            self.status.append(st)
+            if "id" in st and (st["event"] != "target" or st.get("result") in self.FINAL_TARGET):
+                self.by_id[st["id"]] = st
+                self._cv.notify_all()
+
+    def wait_id(self, i, timeout):
+        """The final status of command/target ``i`` (None on timeout)."""
+        with self._cv:
+            self._cv.wait_for(lambda: i in self.by_id, timeout)
+            return self.by_id.get(i)
+
+    def on_telemetry(self, tel):
+        with self._lock:
+            self.telemetry.append(tel)
+
+    def events(self, event, **match):
+        with self._lock:
+            return [s for s in self.status if s["event"] == event and all(s.get(k) == v for k, v in match.items())]
+
+    def find(self, event, **match):
+        ev = self.events(event, **match)
+        return ev[-1] if ev else None
+
+    def wait_for(self, event, timeout, **match):
+        ok = wait_until(lambda: self.find(event, **match) is not None, timeout)
+        return self.find(event, **match) if ok else None
+
+    def last_telemetry(self):
+        with self._lock:
+            return self.telemetry[-1] if self.telemetry else None
+
+
+def command(bridge, rec: Recorder, msg: dict, timeout: float) -> dict:
+    """Send a command and return the status reporting its outcome (AssertionError on no answer)."""
+    cid = bridge.send_command(msg)
+    st = rec.wait_for("command", timeout, id=cid)
+    assert st is not None, f"no outcome for {msg} within {timeout} s; statuses: {rec.status[-5:]}"
+    return st
+
+
+class VehicleProcess:
+    """afar_vehicle_sim as its own process, on a free port; ``address`` is what it printed."""
+
+    def __init__(self, *args, timeout: float = 20.0):
+        cmd = [PY, str(REPO / "apps" / "afar_vehicle_sim"), *args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+        self.lines = []
+        line = ""
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            r, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if r:
+                line = self.proc.stdout.readline()
+                self.lines.append(line)
+                break
+            if self.proc.poll() is not None:
+                break
+        mm = re.search(r"serving MAVLink on (\S+)", line)
+        if not mm:
+            err = self.proc.stderr.read() if self.proc.poll() is not None else ""
+            self.kill()
+            raise RuntimeError(f"afar_vehicle_sim did not start: {line!r} {err}")
+        self.address = mm.group(1)
+
+    def stop(self, sig=None, timeout: float = 10.0):
+        import signal
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig or signal.SIGINT)
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+        self.lines += out.splitlines(keepends=True)
+        return self.proc.returncode, "".join(self.lines), err
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.kill()
+
+
+class RawPeer:
+    """A minimal MAVLink endpoint on a socket for the tests: either a TCP server the bridge connects to (a fake
+    autopilot that records everything the bridge sends), or a client of the emulator.
+
+    As an autopilot (``autopilot=True``) it sends a HEARTBEAT (quadrotor, ArduPilot, GUIDED, armed) every
+    ``hb_period`` wall seconds from sysid 1/compid 1, answers every COMMAND_LONG with ACCEPTED and keeps every
+    message it decodes in ``received`` (in arrival order) with the raw bytes in ``raw``."""
+
+    def __init__(self, *, autopilot: bool = True, hb_period: float = 0.2, sysid: int = 1, compid: int = 1,
+                 connect: str | None = None):
+        self.mav = new_mavlink(sysid, compid)
+        self.parser = new_mavlink(0, 0)
+        self.autopilot = autopilot
+        self.hb_period = hb_period
+        self.received = []
+        self.raw = bytearray()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.conn = None
+        if connect is None:
+            self.lsock = socket.socket()
+            self.lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.lsock.bind(("127.0.0.1", 0))
+            self.lsock.listen(1)
+            self.address = f"tcp:127.0.0.1:{self.lsock.getsockname()[1]}"
+        else:
+            spec = parse_connection(connect)
+            self.lsock = None
+            self.conn = socket.create_connection((spec.host, spec.port), timeout=5)
+            self.conn.setblocking(False)
+            self.address = connect
+        self.position = (357280000, -786980000, 40000)  # lat_e7, lon_e7, relative_alt mm
+        self.extra_out = []  # raw byte strings to interleave with the traffic
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        next_hb = 0.0
+        next_pos = 0.0
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            if self.conn is None:
+                r, _, _ = select.select([self.lsock], [], [], 0.05)
+                if r:
+                    self.conn, _ = self.lsock.accept()
+                    self.conn.setblocking(False)
+                continue
+            now = time.monotonic()
+            if self.autopilot and now >= next_hb:
+                next_hb = now + self.hb_period
+                self.send(self.mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                                    M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED |
+                                                    M.MAV_MODE_FLAG_SAFETY_ARMED, 4, M.MAV_STATE_ACTIVE))
+            if self.autopilot and now >= next_pos:
+                next_pos = now + 0.05
+                la, lo, alt = self.position
+                self.send(self.mav.global_position_int_encode(int((now - t0) * 1000), la, lo, alt + 100000, alt,
+                                                              0, 0, 0, 0))
+            while self.extra_out:
+                self.send_raw(self.extra_out.pop(0))
+            r, _, _ = select.select([self.conn], [], [], 0.01)
+            if r:
+                try:
+                    data = self.conn.recv(65536)
+                except (BlockingIOError, OSError):
+                    data = b""
+                if not data:
+                    continue
+                with self._lock:
+                    self.raw += data
+                for m in self.parser.parse_buffer(data) or []:
+                    with self._lock:
+                        self.received.append(m)
+                    if self.autopilot and m.get_type() == "COMMAND_LONG":
+                        self.send(self.mav.command_ack_encode(m.command, M.MAV_RESULT_ACCEPTED, 0, 0,
+                                                              m.get_srcSystem(), m.get_srcComponent()))
+
+    def send(self, msg):
+        self.send_raw(pack(self.mav, msg))
+
+    def send_raw(self, data: bytes):
+        if self.conn is None:
+            return
+        try:
+            self.conn.setblocking(True)
+            self.conn.sendall(data)
+        except OSError:
+            pass
+        finally:
+            try:
+                self.conn.setblocking(False)
+            except OSError:
+                pass
+
+    def messages(self, typ=None):
+        with self._lock:
+            return [m for m in self.received if typ is None or m.get_type() == typ]
+
+    def recv_match(self, typ, timeout: float, cond=None):
+        """The first message of this type received after the call (polling ``received``)."""
+        with self._lock:
+            start = len(self.received)
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            with self._lock:
+                new = self.received[start:]
+            for m in new:
+                if m.get_type() == typ and (cond is None or cond(m)):
+                    return m
+            time.sleep(0.002)
+        return None
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        for s in (self.conn, self.lsock):
+            if s is not None:
+                s.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
