@@ -1,0 +1,545 @@
+"""The PN channel sounder: one reading per PN period, without any carrier or timing loop to tune.
+
+Pure numpy/scipy (no GNU Radio). :class:`PnSounder` takes the received complex samples one PN period (a
+*window* of ``spec.period_samples`` samples) at a time and returns one reading per window, a dict with the
+``meas`` keys of :mod:`afar_blocks.core.messages`.
+
+How it works
+------------
+The pilot is periodic, so any window of one period holds one whole cyclic shift of it, and the circular
+cross-correlation of the window with the known period finds the code phase at once. The template ``q`` is the
+period as AERPAW's receiver saw it after its matched filter: the zero-stuffed chips through the pulse-shaping
+root-raised cosine at unit DC gain (``firdes.root_raised_cosine(1, ...)``), so that the correlation sampled at
+one sample per chip *is* AERPAW's correlation vector ``c``.
+
+*Acquisition* (no lock yet): a search over carrier offset and code phase at once. The window's spectrum X is
+computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the
+coherent integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's
+spectrum over the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples
+apart, half a chip). All hypotheses of a sub-range are one batched FFT. The +-``max_cfo_hz`` range is split into
+sub-ranges searched in turn, one per window, starting at the last known offset, so that acquisition costs a
+few milliseconds per period instead of one big search; a peak at the edge of a sub-range (a strong signal's
+sidelobe) extends the search to the neighbour on the same window. A peak above the acquisition threshold
+(13 dB above the mean correlation power: about 1e-3 false alarms per search over ~1e6 cells) is confirmed by
+one tracking step on the same window.
+
+*Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase
+drift from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward).
+Per window: the pilot is wiped off with the template at the predicted code phase, the wiped samples are
+summed over 80 blocks and the residual carrier offset is the peak of their periodogram within +-100 Hz
+(maximum likelihood, refined by Newton steps); the window is then de-rotated by the refined offset,
+transformed once (scipy FFT, complex64), multiplied by the template spectrum over the band, and the code phase
+is refined to a fraction of a sample by Newton's method on |r(tau)|^2, evaluated directly from the band
+spectrum (r, r', r'' as sums over the band). The correlation at one sample per chip, at the refined fractional
+phase, is a 4095-point inverse FFT of the band spectrum folded modulo the number of chips.
+
+Readings (per window)
+---------------------
+- ``power_db``, ``quality_db``: AERPAW's exactly, from ``c`` at 1 sample per chip rolled so that its peak
+  (argmax |c|) sits at index 2: power = 20 log10|c1+c2+c3| - rx_gain_db, quality = that minus
+  20 log10|mean(c[2000:3000])| (complex mean). For the m-sequence, a clean pilot gives
+  20 log10(4093) = 72.24 dB; pure noise gives about 44 +- 6 dB. For a clean pilot, power_db = rss_dbfs +
+  72.24 - rx_gain_db. When the pilot is not detected, ``c`` is taken at the last known (or zero) carrier and
+  phase, so these two read what AERPAW's receiver read on noise.
+- ``snr_db``: Ec/N0 = S / (N0 * chip rate) = post-correlation SNR / chips, where the noise variance is measured
+  on the correlation lags away from the peak (noise in the pilot's own band, so noise outside it does not
+  count) and the pilot energy is the energy of the correlation within +-2 chips of the peak minus the noise
+  there (so sub-chip multipath is counted whole). With white noise over the sample rate this equals
+  10 log10(S/N_total) + 10 log10(samples_per_chip).
+- ``rss_dbfs``: S, the pilot's own power, noise removed, in dB relative to a unit-amplitude complex sample.
+- ``cfo_hz``: carrier offset (positive: received above nominal); ``delay_samples``: the code phase in samples,
+  fractional, in [0, period_samples): where the period's first sample sits in the window.
+- ``snr_db``, ``rss_dbfs``, ``cfo_hz`` and ``delay_samples`` are NaN when the pilot is not detected in that
+  window (post-correlation SNR below ``detect_threshold_db``): there is nothing calibrated to measure. The lock is
+  held through up to ``max_misses`` such windows before acquiring again.
+
+Bad samples
+-----------
+NaN/inf samples are counted (``bad_samples``) and zeroed; a window with more than ``max_bad_fraction`` of them
+(1 % by default) yields no reading (``process_period`` returns None, ``dropped_periods`` counts it) and does
+not touch the lock. A window with fewer is read with the zeroed samples left out (the energy loss is corrected).
+A window whose readings come out non-finite (all zeros, overflow) is dropped the same way.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import scipy.fft as sfft
+
+from .messages import KEYS
+from .waveform import AFAR_PILOT, PilotSpec
+
+_TWO_PI = 2.0 * math.pi
+
+
+def _geom(phase0: float, step: float, n: int, dtype=np.complex128) -> np.ndarray:
+    """exp(1j * (phase0 + k * step)) for k = 0..n-1, as an outer product of two short exponentials (one
+    complex exponential per sqrt(n) samples instead of one per sample)."""
+    b = int(math.isqrt(max(n - 1, 0))) + 1
+    a = (n + b - 1) // b
+    hi = np.exp(1j * (phase0 + step * b * np.arange(a))).astype(dtype, copy=False)
+    lo = np.exp(1j * step * np.arange(b)).astype(dtype, copy=False)
+    return np.multiply.outer(hi, lo).ravel()[:n]
+
+
+def _wrap(d: float, period: float) -> float:
+    """d wrapped into [-period/2, period/2)."""
+    return (d + period / 2.0) % period - period / 2.0
+
+
+@dataclasses.dataclass
+class _Track:
+    cfo_hz: float
+    delay: float  # code phase of the last window, samples
+    drift: float = 0.0  # code phase change per window, samples
+    misses: int = 0
+    n_fixes: int = 0
+
+
+class PnSounder:
+    """The PN channel sounder. Feed it windows of ``period_samples`` samples (``process_period``) or a whole
+    array (``process``); each window gives one reading dict (``meas`` keys) or None for a dropped window.
+
+    Parameters: ``spec`` (the pilot, :class:`PilotSpec`), ``rx_gain_db`` (subtracted from power_db, as AERPAW
+    did), ``max_cfo_hz`` (carrier search range, +-), ``max_bad_fraction`` (NaN/inf share above which a window
+    gives no reading), ``detect_threshold_db`` (post-correlation SNR for a detection; 10 dB is a false alarm
+    about once in 2000 windows, and sits below where AERPAW's quality is pure noise), ``acq_threshold_db``
+    (acquisition peak over the mean correlation power), ``acq_bins_per_period`` (carrier hypotheses searched
+    per window while acquiring: the cost knob), ``max_misses`` (windows without detection before acquiring
+    again), ``track_cfo_hz`` (how far the carrier may move between two windows).
+    """
+
+    def __init__(self, spec: PilotSpec = AFAR_PILOT, *, rx_gain_db: float = 0.0, max_cfo_hz: float = 12e3,
+                 max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
+                 acq_threshold_db: float = 13.0, acq_bins_per_period: int = 160, max_misses: int = 4,
+                 track_cfo_hz: float = 100.0):
+        if not isinstance(spec, PilotSpec):
+            raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
+        if not 0 <= max_cfo_hz < spec.samp_rate / 4:
+            raise ValueError(f"max_cfo_hz must be in [0, samp_rate/4), got {max_cfo_hz}")
+        if not 0 <= max_bad_fraction < 0.5:
+            raise ValueError(f"max_bad_fraction must be in [0, 0.5), got {max_bad_fraction}")
+        if acq_bins_per_period < 1 or max_misses < 0:
+            raise ValueError("acq_bins_per_period must be >= 1 and max_misses >= 0")
+        self.spec = spec
+        self.rx_gain_db = float(rx_gain_db)
+        self.max_cfo_hz = float(max_cfo_hz)
+        self.max_bad_fraction = float(max_bad_fraction)
+        self.detect_threshold = 10.0 ** (detect_threshold_db / 10.0)
+        self.acq_threshold = 10.0 ** (acq_threshold_db / 10.0)
+        self.acq_bins_per_period = int(acq_bins_per_period)
+        self.max_misses = int(max_misses)
+        self.track_cfo_hz = float(track_cfo_hz)
+
+        L = self.L = spec.period_samples
+        N = self.N = spec.chips
+        sps = self.sps = spec.samples_per_chip
+        self.fs = float(spec.samp_rate)
+        self.df = self.fs / L  # FFT bin = 1 / period
+        # Template: the chips through the RRC at unit DC gain (AERPAW's matched filter output per chip).
+        q = dataclasses.replace(spec, amplitude=1.0).period.real.astype(np.float64) / sps
+        self.q = q.astype(np.float32)
+        self.Eq = float(np.dot(q, q))
+        Q = np.fft.fft(q)
+        # The pilot's band: +-(1 + rolloff)/2 chip rate, in bins of 1/period (N bins per chip rate). The
+        # truncated RRC leaks about -50 dB of its energy outside; that is left out.
+        bh = min(N - 1, int(math.ceil((1.0 + spec.rolloff) / 2.0 * N)))
+        self.bh = bh
+        self.band_f = np.arange(-bh, bh + 1)  # signed bins
+        self.W = self.band_f.size
+        self.band_idx = self.band_f % L  # positions in an L-point FFT
+        self.Qc_band = np.conj(Q[self.band_idx]).astype(np.complex128)
+        self.Qc_band64 = self.Qc_band.astype(np.complex64)
+        self.omega = _TWO_PI * self.band_f / L  # rad per sample of lag
+        # folding the band modulo the number of chips (for the 1 sample/chip correlation)
+        fold = self.band_f % N
+        self._fold_a = slice(0, min(N, self.W))
+        self._fold_b = slice(min(N, self.W), self.W)
+        self._fold_ia = fold[self._fold_a]
+        self._fold_ib = fold[self._fold_b]
+        # acquisition: lags on an M-point grid (M >= band width)
+        self.M = sfft.next_fast_len(self.W)
+        self.acq_lag_step = L / self.M
+        self._acq_pos = (self.band_f % self.M)
+        self.max_bin = int(math.ceil(self.max_cfo_hz / self.df))
+        # CFO estimation: block sums of the wiped samples
+        divs = [d for d in range(8, 257) if L % d == 0]
+        nb = min(divs, key=lambda d: abs(d - 80)) if divs else 1
+        self.nblocks = nb
+        self.tb = (np.arange(nb) + 0.5) * (L / nb) / self.fs  # block centre times, s
+        if nb / (2 * L / self.fs) <= self.track_cfo_hz:
+            raise ValueError("track_cfo_hz too large for this period")
+        self._pgram: dict = {}
+        self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
+        self._blk = L // nb
+        # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
+        self._mp_half = 4  # +-2 chips at 2 per chip
+        c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
+        k0 = int(np.argmax(np.abs(c2)))
+        win = (k0 + np.arange(-self._mp_half, self._mp_half + 1)) % c2.size
+        self.kappa = float(np.sum(np.abs(c2[win]) ** 2) / np.abs(c2[k0]) ** 2)
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget the lock and the counters."""
+        self.track: _Track | None = None
+        self.last_cfo_hz = 0.0
+        self.last_delay = 0.0
+        self._acq_queue: list[tuple[int, int]] = []
+        self._acq_done: set[tuple[int, int]] = set()
+        self.periods = 0
+        self.readings = 0
+        self.detections = 0
+        self.dropped_periods = 0
+        self.bad_samples = 0
+        self.last_info: dict = {}
+
+    @property
+    def locked(self) -> bool:
+        return self.track is not None
+
+    @property
+    def period_samples(self) -> int:
+        return self.L
+
+    def shift(self, samples: float) -> None:
+        """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
+        code phase moves with it, modulo the period."""
+        if self.track is not None:
+            self.track.delay = (self.track.delay - samples) % self.L
+        self.last_delay = (self.last_delay - samples) % self.L
+
+    # ------------------------------------------------------------------ public processing
+    def process(self, samples: np.ndarray, start_time: float = 0.0) -> list[dict]:
+        """Readings of every whole window of ``samples`` (windows start at sample 0; a partial last window is
+        ignored); t = start_time + middle of the window / samp_rate. Dropped windows give no reading."""
+        x = np.asarray(samples)
+        out = []
+        for k in range(x.size // self.L):
+            t = start_time + (k * self.L + self.L / 2.0) / self.fs
+            r = self.process_period(x[k * self.L:(k + 1) * self.L], t)
+            if r is not None:
+                out.append(r)
+        return out
+
+    def process_period(self, x: np.ndarray, t: float) -> dict | None:
+        """One reading from one window of exactly ``period_samples`` samples, time-stamped ``t`` (the middle of
+        the window on the mission clock). None (and ``dropped_periods`` += 1) for a window of garbage."""
+        if x.shape != (self.L,):
+            raise ValueError(f"a window must hold {self.L} samples, got shape {x.shape}")
+        self.periods += 1
+        x = np.asarray(x, dtype=np.complex64)
+        n_bad = 0
+        if not math.isfinite(float(np.sum(x.view(np.float32), dtype=np.float64))):  # cheap test first
+            finite = np.isfinite(x)
+            n_bad = int(self.L - np.count_nonzero(finite))
+        if n_bad:
+            self.bad_samples += n_bad
+            if n_bad > self.max_bad_fraction * self.L:
+                return self._drop(f"{n_bad} bad samples")
+            x = np.where(finite, x, np.complex64(0))
+        good = 1.0 - n_bad / self.L
+        with np.errstate(all="ignore"):
+            if self.track is not None:
+                res = self._track_step(x, self.track.cfo_hz, self._predict_delay(), 8.0, good)
+                if res["detected"]:
+                    self._update_track(res)
+                else:
+                    tr = self.track
+                    tr.misses += 1
+                    tr.delay = (tr.delay + tr.drift) % self.L
+                    if tr.misses > self.max_misses:
+                        self._start_acquisition()
+            else:
+                res = self._acquire(x, good)
+        reading = self._reading(res, t)
+        if reading is None:
+            return self._drop("non-finite reading")
+        self.readings += 1
+        self.detections += bool(res["detected"])
+        self.last_info = {k: v for k, v in res.items() if k not in ("c",)}
+        self.last_info["n_bad"] = n_bad
+        return reading
+
+    # ------------------------------------------------------------------ internals
+    def _drop(self, why: str):
+        self.dropped_periods += 1
+        self.last_info = {"dropped": why}
+        if self.track is not None:
+            self.track.delay = (self.track.delay + self.track.drift) % self.L
+        return None
+
+    def _predict_delay(self) -> float:
+        tr = self.track
+        return (tr.delay + tr.drift) % self.L
+
+    def _update_track(self, res: dict) -> None:
+        tr = self.track
+        step = _wrap(res["delay"] - tr.delay, self.L) / (tr.misses + 1)
+        if tr.n_fixes == 0:
+            tr.drift = 0.0 if abs(step) > 16 else step
+        else:
+            tr.drift += 0.3 * (step - tr.drift)
+        tr.delay = res["delay"]
+        tr.cfo_hz = res["cfo_hz"]
+        tr.misses = 0
+        tr.n_fixes += 1
+        self.last_cfo_hz = tr.cfo_hz
+        self.last_delay = tr.delay
+
+    def _start_acquisition(self) -> None:
+        self.track = None
+        self._acq_queue = []
+
+    def _reading(self, res: dict, t: float) -> dict | None:
+        c = res["c"]
+        k0 = int(np.argmax(np.abs(c)))
+        cr = np.roll(c, 2 - k0)  # AERPAW: peak at index 2
+        peak3 = abs(complex(cr[1] + cr[2] + cr[3]))
+        floor = abs(complex(np.mean(cr[2000:3000]))) if cr.size >= 3000 else abs(complex(np.mean(cr[cr.size // 2:])))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            power_db = 20.0 * math.log10(peak3) - self.rx_gain_db if peak3 > 0 else -math.inf
+            quality_db = 20.0 * math.log10(peak3) - 20.0 * math.log10(floor) if peak3 > 0 and floor > 0 else math.nan
+        if not (math.isfinite(power_db) and math.isfinite(quality_db) and math.isfinite(t)):
+            return None
+        nan = math.nan
+        if res["detected"]:
+            snr_db, rss_dbfs = res["snr_db"], res["rss_dbfs"]
+            cfo, delay = res["cfo_hz"], res["delay"]
+        else:
+            snr_db = rss_dbfs = cfo = delay = nan
+        vals = (float(t), power_db, quality_db, snr_db, rss_dbfs, cfo, delay)
+        return dict(zip(KEYS["meas"], (float(v) for v in vals)))
+
+    # -- correlation helpers (R = band spectrum of the correlation, i.e. X[band] * conj(Q[band]))
+    def _fold(self, R: np.ndarray, phi: float) -> np.ndarray:
+        """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips: its inverse
+        N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
+        v = R * _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W)
+        F = np.zeros(self.N, dtype=np.complex128)
+        F[self._fold_ia] = v[self._fold_a]
+        if self._fold_ib.size:
+            F[self._fold_ib] += v[self._fold_b]
+        return F
+
+    def _c_from_R(self, R: np.ndarray, phi: float) -> np.ndarray:
+        """AERPAW's correlation vector: r at phi + sps*k, one sample per chip."""
+        return sfft.ifft(self._fold(R, phi), workers=1) * (self.N / self.L)
+
+    def _corr2(self, R: np.ndarray, phi: float) -> np.ndarray:
+        """r at 2 samples per chip from phi: element 2k is r(phi + sps*k), 2k+1 is r(phi + sps*(k + 1/2))."""
+        F = np.stack([self._fold(R, phi), self._fold(R, phi + self.sps / 2.0)])
+        c = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        return c.T.ravel()
+
+    def _lattice_from_R(self, R: np.ndarray, phi0: float) -> np.ndarray:
+        """r on a lattice of 4 points per chip starting at phi0: element 4k+i is r(phi0 + sps*(k + i/4))."""
+        step = self.sps / 4.0
+        F = np.stack([self._fold(R, phi0 + i * step) for i in range(4)])
+        lat = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        return lat.T.ravel()
+
+    def _r_derivs(self, R: np.ndarray, tau: float):
+        e = R * _geom(self.omega[0] * tau, _TWO_PI * tau / self.L, self.W)
+        return e @ self._derivw
+
+    def _newton_delay(self, R: np.ndarray, tau: float, radius: float) -> tuple[float, complex]:
+        t0 = tau
+        r0 = None
+        for _ in range(4):
+            r0, r1, r2 = self._r_derivs(R, tau)
+            g = 2.0 * (r0.conjugate() * r1).real
+            h = 2.0 * (abs(r1) ** 2 + (r0.conjugate() * r2).real)
+            if h >= 0:
+                r0 = None
+                break
+            stepv = max(-2.0, min(2.0, -g / h))
+            tau += stepv
+            r0 = None
+            if abs(stepv) < 1e-3:
+                break
+        if abs(_wrap(tau - t0, self.L)) > radius + 2.0:
+            tau = t0
+        if r0 is None:
+            r0 = self._r_derivs(R, tau)[0]
+        return tau % self.L, r0
+
+    def _periodogram_cfo(self, z: np.ndarray, span_hz: float) -> tuple[float, float]:
+        """ML frequency of the block sums z (at block centre times self.tb) within +-span_hz: grid, then
+        Newton on |Z(nu)|^2. Returns (nu, |Z(nu)|)."""
+        T = self.L / self.fs
+        step = 0.25 / T
+        key = round(span_hz, 6)
+        if key not in self._pgram:
+            grid = np.arange(-span_hz, span_hz + step / 2, step)
+            self._pgram[key] = (grid, np.exp(-1j * _TWO_PI * np.outer(grid, self.tb)))
+        grid, E = self._pgram[key]
+        P = np.abs(E @ z)
+        i = int(np.argmax(P))
+        nu = float(grid[i])
+        tt = self.tb - self.tb.mean()
+        zc = z * np.exp(-1j * _TWO_PI * nu * self.tb)
+        for _ in range(3):
+            # |Z(nu + d)|^2 with Z(nu+d) = sum zc e^{-j 2 pi d t}
+            e = zc
+            Z0 = e.sum()
+            Z1 = (e * (-1j * _TWO_PI * tt)).sum()
+            Z2 = (e * (-(_TWO_PI * tt) ** 2)).sum()
+            g = 2.0 * (Z0.conjugate() * Z1).real
+            h = 2.0 * (abs(Z1) ** 2 + (Z0.conjugate() * Z2).real)
+            if h >= 0:
+                break
+            d = max(-step, min(step, -g / h))
+            nu += d
+            zc = zc * np.exp(-1j * _TWO_PI * d * self.tb)
+            if abs(d) < 1e-4:
+                break
+        return nu, abs(zc.sum())
+
+    def _track_step(self, x: np.ndarray, cfo_pred: float, delay_pred: float, radius: float, good: float) -> dict:
+        """One window with a known approximate carrier and code phase: refine both, measure, detect."""
+        L, fs, nb, blk = self.L, self.fs, self.nblocks, self._blk
+        # 1. residual carrier: the pilot wiped off at the predicted code phase, de-rotated by the predicted
+        #    carrier block-wise (the in-block rotation is the same for every block: one matrix-vector product)
+        w = -_TWO_PI * cfo_pred / fs
+        xq = x * np.roll(self.q, int(round(delay_pred)) % L)
+        z = (xq.reshape(nb, blk) @ _geom(0.0, w, blk, np.complex64)).astype(np.complex128)
+        z *= _geom(0.0, w * blk, nb)
+        nu, _ = self._periodogram_cfo(z, self.track_cfo_hz)
+        cfo = cfo_pred + nu
+        # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
+        X = sfft.fft(x * _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), workers=1)
+        R = X[self.band_idx].astype(np.complex128) * self.Qc_band
+        return self._measure(R, delay_pred, radius, good, cfo)
+
+    def _measure(self, R: np.ndarray, delay_pred: float, radius: float, good: float, cfo: float) -> dict:
+        L, sps, N = self.L, self.sps, self.N
+        start = delay_pred
+        if radius > sps / 4.0:
+            # far from the peak (just acquired): best point of a 4-per-chip lattice near the prediction first
+            phi0 = delay_pred % (sps / 4.0)
+            lat = self._lattice_from_R(R, phi0)
+            lat_tau = phi0 + np.arange(lat.size) * (sps / 4.0)
+            dist = np.abs((lat_tau - delay_pred + L / 2) % L - L / 2)
+            cand = np.flatnonzero(dist <= radius + sps / 4.0)
+            start = float(lat_tau[cand[np.argmax(np.abs(lat[cand]))]])
+        tau, rpk = self._newton_delay(R, start, radius + sps / 4.0)
+        # AERPAW's c at the refined phase (and the half-chip points), noise from the lags away from the peak
+        phi = tau % sps
+        kpk = int(round((tau - phi) / sps)) % N
+        c2 = self._corr2(R, phi)
+        c = c2[0::2]
+        off = np.abs((np.arange(N) - kpk + N // 2) % N - N // 2) > 8
+        co = c[off]
+        var_c = float(np.mean(np.abs(co - co.mean()) ** 2))
+        # pilot energy within +-2 chips (sub-chip multipath counted whole), noise removed
+        win = (2 * kpk + np.arange(-self._mp_half, self._mp_half + 1)) % c2.size
+        e_win = float(np.sum(np.abs(c2[win]) ** 2))
+        p_hat = (e_win - win.size * var_c) / self.kappa  # |g|^2 Eq^2, single-path equivalent
+        stat = abs(rpk) ** 2 / var_c if var_c > 0 else 0.0
+        detected = bool(stat >= self.detect_threshold and p_hat > 0)
+        # corrections for zeroed bad samples: signal amplitude scales by good, noise variance by good
+        c = c / good
+        snr_db = rss_dbfs = math.nan
+        if p_hat > 0 and var_c > 0:
+            p_sig = p_hat / good ** 2
+            var_n = var_c / good
+            snr_db = 10.0 * math.log10(p_sig / var_n) - 10.0 * math.log10(N)
+            rss_dbfs = 10.0 * math.log10(p_sig / (self.Eq * L))
+        return {"detected": detected, "stat_db": 10 * math.log10(stat) if stat > 0 else -math.inf,
+                "cfo_hz": cfo, "delay": tau, "snr_db": snr_db, "rss_dbfs": rss_dbfs, "c": c}
+
+    # -- acquisition
+    def _subranges(self) -> list[tuple[int, int]]:
+        """Carrier hypotheses (in bins) split into sub-ranges, nearest to the last known offset first."""
+        D, H = self.max_bin, self.acq_bins_per_period
+        centre = int(round(self.last_cfo_hz / self.df))
+        centre = max(-D, min(D, centre))
+        lo0 = max(-D, centre - H // 2)
+        hi0 = min(D, lo0 + H - 1)
+        out = [(lo0, hi0)]
+        left, right = lo0 - 1, hi0 + 1
+        while left >= -D or right <= D:
+            if right <= D:
+                out.append((right, min(D, right + H - 1)))
+                right += H
+            if left >= -D:
+                out.append((max(-D, left - H + 1), left))
+                left -= H
+        return out
+
+    def _search(self, X: np.ndarray, lo: int, hi: int):
+        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid). Returns (best bin,
+        best lag in samples, peak / mean correlation power over the lags of that hypothesis)."""
+        L, W, M, bh = self.L, self.W, self.M, self.bh
+        H = hi - lo + 1
+        idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % L
+        view = np.lib.stride_tricks.sliding_window_view(X[idx], W)[:H]
+        best = (-1.0, lo, 0)
+        chunk = 32
+        B = np.empty((min(chunk, H), M), dtype=np.complex64)
+        for s in range(0, H, chunk):
+            v = view[s:s + chunk]
+            n = v.shape[0]
+            Bv = B[:n]
+            Bv[:, bh + 1:M - bh] = 0
+            np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
+            np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
+            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)
+            p = F.real ** 2
+            p += F.imag ** 2
+            am = np.argmax(p, axis=1)
+            ratio = p[np.arange(n), am] * M / np.maximum(p.sum(axis=1), 1e-30)
+            j = int(np.argmax(ratio))
+            if ratio[j] > best[0]:
+                best = (float(ratio[j]), lo + s + j, int(am[j]))
+        return best[1], best[2] * self.acq_lag_step, best[0]
+
+    def _acquire(self, x: np.ndarray, good: float) -> dict:
+        X = sfft.fft(x)
+        if not self._acq_queue:
+            self._acq_queue = self._subranges()
+            self._acq_pos_i = 0
+        n = len(self._acq_queue)
+        i = self._acq_pos_i % n
+        lo, hi = self._acq_queue[i]
+        self._acq_pos_i = (i + 1) % n
+        d, tau, ratio = self._search(X, lo, hi)
+        searched = {(lo, hi)}
+        # a peak at the edge of the sub-range may be the sidelobe of a strong pilot next door: look there too
+        for _ in range(n):
+            if ratio < self.acq_threshold:
+                break
+            if d - lo <= 1 and lo > -self.max_bin:
+                nb = (max(-self.max_bin, lo - self.acq_bins_per_period), lo - 1)
+            elif hi - d <= 1 and hi < self.max_bin:
+                nb = (hi + 1, min(self.max_bin, hi + self.acq_bins_per_period))
+            else:
+                break
+            if nb in searched:
+                break
+            searched.add(nb)
+            d2, tau2, ratio2 = self._search(X, *nb)
+            lo, hi = nb
+            if ratio2 > ratio:
+                d, tau, ratio = d2, tau2, ratio2
+            else:
+                break
+        if ratio >= self.acq_threshold:
+            res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
+            if res["detected"]:
+                self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
+                self.track.n_fixes = 1
+                self.last_cfo_hz = res["cfo_hz"]
+                self.last_delay = res["delay"]
+                res["acq_ratio_db"] = 10 * math.log10(ratio)
+                return res
+        # not found: AERPAW's readings at the last known carrier and phase, nothing calibrated
+        dl = int(round(self.last_cfo_hz / self.df))
+        R = X[(self.band_idx + dl) % self.L].astype(np.complex128) * self.Qc_band
+        c = self._c_from_R(R, self.last_delay % self.sps) / good
+        return {"detected": False, "c": c, "acq_ratio_db": 10 * math.log10(max(ratio, 1e-30)),
+                "cfo_hz": math.nan, "delay": math.nan}
