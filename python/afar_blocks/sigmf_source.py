@@ -1,0 +1,17 @@
+"""sigmf_source: a SigMF recording (cf32_le or ci16_le) as a complex stream, with its time stamps as tags.
+
+The file is opened and validated when the block is made (core.recording.open_sigmf): a missing, truncated or
+inconsistent recording, or an unsupported datatype, raises core.recording.RecordingError naming the file and the
+problem. Sample rate and centre frequency come from the metadata (``samp_rate()``, ``frequency()``); every
+capture segment's core:datetime becomes an ``rx_time`` tag on its first sample, so readings from a replayed
+recording carry the recording's own times.
+"""
+from ._recording_source import RecordingSource
+from .core.recording import open_sigmf
+
+
+class sigmf_source(RecordingSource):
+    """Replays ``filename`` (the .sigmf-meta, the .sigmf-data or their base name); ``repeat`` loops it."""
+
+    def __init__(self, filename, repeat=False):
+        RecordingSource.__init__(self, "afar_sigmf_source", open_sigmf(filename), repeat)
