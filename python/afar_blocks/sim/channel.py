@@ -9,12 +9,15 @@ at once (numpy arrays, ENU metres of ``AFAR_FIELD.frame``):
   ``pattern.weight`` and floored at ``pattern.null_floor_db``); the drone's side is taken in its body frame, so
   that its yaw, pitch and roll tilt the null;
 - a two-ray ground reflection (Fresnel coefficient of a vertical-polarised wave on soil, reduced by roughness);
-- correlated shadowing: a Gaussian random field over the drone's horizontal position, exponential covariance
-  ``std_db**2 * exp(-r / corr_m)`` (Gudmundson), drawn once per seed on a periodic grid by circulant embedding
-  and interpolated bilinearly, so a revisit sees the same value; optionally mapped to the empirical marginal
-  of the records (their deep fades) by a Gaussian copula;
-- fast fading (the reading-to-reading spread): Gaussian in dB, correlated in time at hover and decorrelating
-  with the distance flown;
+- correlated shadowing with blockage (the air-to-ground line-of-sight model): where the line of sight is
+  clear, ``std_db`` times a Gaussian random field over the drone's horizontal position with exponential
+  covariance ``exp(-r / corr_m)`` (Gudmundson); where it is blocked, ``block_db`` lower with ``block_std_db``;
+  blocked where a second correlated field (``block_corr_m``) falls below a probability that decreases with the
+  elevation angle (logistic: ~50 % near the horizon, ~1 % at 45 deg on the records). Both fields are drawn
+  once per seed on a periodic grid by circulant embedding and interpolated bilinearly, so a revisit sees the
+  same value; the records' abrupt 20..30 dB drop-outs lasting seconds are this blockage;
+- fast fading (the reading-to-reading spread; drawn by the twins, see ``twin_readings.ReadingTwin``):
+  Gaussian in dB, ``hover_std_db`` correlated over ``tau_s`` while hovering, ``std_db`` white while moving;
 - the drone's heading relative to the bearing of the rover (body shadowing): a first/second harmonic in dB;
 - the receiver: thermal noise at ``noise_dbfs`` per complex sample, I/Q clipping at full scale (saturation),
   a per-flight power offset of ``power_db`` (uncalibrated, tens of dB), the B210's oscillator error (+-2 ppm:
@@ -47,8 +50,9 @@ DEFAULTS = {
     "path_loss": {"exponent": 2.5, "link_db_mean": 120.0, "link_db_std": 6.0},
     "pattern": {"weight": 1.0, "null_floor_db": -20.0},
     "ground": {"eps_r": 15.0, "roughness_m": 0.05, "enabled": True},
-    "shadowing": {"std_db": 9.0, "corr_m": 30.0, "grid_m": 2.5, "grid_n": 512, "marginal": None},
-    "fast_fading": {"std_db": 1.5, "tau_s": 0.3, "corr_m": 0.05},
+    "shadowing": {"std_db": 5.0, "corr_m": 30.0, "block_db": 25.0, "block_std_db": 10.0, "block_c0": -2.5,
+                  "block_c1": -1.0, "block_corr_m": 15.0, "grid_m": 2.5, "grid_n": 512},
+    "fast_fading": {"std_db": 0.7, "hover_std_db": 0.2, "tau_s": 0.13, "corr_m": 1.0},
     "yaw": {"harmonics": [[0.0, 0.0], [0.0, 0.0]]},
     "receiver": {"noise_dbfs": -30.0, "clip": 1.0, "power_offset_db_mean": 0.0, "power_offset_db_std": 10.0,
                  "rx_gain_db": 0.0, "ppm_max": 2.0},
@@ -205,15 +209,10 @@ class AfarChannel:
                                cfo_hz=float(ppm) * 1e-6 * self.carrier_hz,
                                delay0_samples=float(u_d0) * 65520.0, phase0=2 * np.pi * float(u_ph))
         sh = params["shadowing"]
-        self.shadow = GaussianField(sh["std_db"], sh["corr_m"], rng, sh.get("grid_m", 2.5), sh.get("grid_n", 512),
-                                    origin=(self.rover[0] - 0.5 * sh.get("grid_n", 512) * sh.get("grid_m", 2.5),
-                                            self.rover[1] - 0.5 * sh.get("grid_n", 512) * sh.get("grid_m", 2.5)))
-        marg = sh.get("marginal")
-        self._marg = None
-        if marg:
-            p = np.asarray(marg["p"], float)
-            q = np.asarray(marg["q"], float)
-            self._marg = (p, q)
+        gm, gn = sh.get("grid_m", 2.5), int(sh.get("grid_n", 512))
+        origin = (self.rover[0] - 0.5 * gn * gm, self.rover[1] - 0.5 * gn * gm)
+        self.shadow = GaussianField(1.0, sh["corr_m"], rng, gm, gn, origin=origin)
+        self.block = GaussianField(1.0, sh.get("block_corr_m", sh["corr_m"]), rng, gm, gn, origin=origin)
         self.fast_seed = int(rng.integers(2**63 - 1))
 
     @classmethod
@@ -297,13 +296,47 @@ class AfarChannel:
             g = g + a * np.cos(k * phi) + b * np.sin(k * phi)
         return g
 
-    def shadowing_db(self, e, n):
-        """The correlated shadowing at the drone's horizontal position (same value on a revisit)."""
-        if self._marg is None:
-            return self.shadow.values(e, n)
+    def block_probability(self, el_deg):
+        """Probability that the line of sight is blocked at this elevation (deg): logistic, falling with
+        elevation (the air-to-ground line-of-sight model fitted on the records)."""
+        from scipy.special import expit
+        sh = self.params["shadowing"]
+        if sh.get("block_db", 0.0) <= 0:
+            return np.zeros(np.shape(el_deg))
+        return expit(sh["block_c0"] + sh["block_c1"] * (np.asarray(el_deg, float) - 30.0) / 10.0)
+
+    def blocked(self, e, n, alt):
+        """True where the line of sight is blocked: a second correlated field below the elevation-dependent
+        threshold (the same place at the same altitude is always blocked or always clear)."""
+        _, _, el = self.geometry(e, n, alt)
+        p = self.block_probability(np.degrees(el))
+        return _norm_cdf(self.block.unit(e, n)) < p
+
+    def shadowing_db(self, e, n, alt=None):
+        """The shadowing (dB) at the drone's position: clear line of sight: ``std_db`` x a correlated unit
+        field; blocked: ``block_db`` lower, with ``block_std_db`` x the same field. ``alt`` (default the
+        search altitude) sets the elevation, hence the chance of blockage. Same value on a revisit."""
+        sh = self.params["shadowing"]
+        alt = AFAR_FIELD.search_alt_m if alt is None else alt
         z = self.shadow.unit(e, n)
-        p, q = self._marg
-        return self.shadow.std * np.interp(_norm_cdf(z), p, q)
+        b = self.blocked(e, n, alt)
+        return np.where(b, -float(sh.get("block_db", 0.0)) + float(sh.get("block_std_db", sh["std_db"])) * z,
+                        float(sh["std_db"]) * z)
+
+    def shadowing_std_db(self, el_deg=None) -> float:
+        """The shadowing's overall standard deviation (dB) at an elevation (deg; default: that of 40 m
+        altitude at 100 m): the clear std, the blocked std and the blockage step mixed. For a Gaussian bound
+        (issue 6) use this with :attr:`shadowing_corr_m`."""
+        sh = self.params["shadowing"]
+        if el_deg is None:
+            el_deg = np.degrees(np.arctan2(AFAR_FIELD.search_alt_m - self.rover_h, 100.0))
+        p = float(self.block_probability(el_deg))
+        s1, s2, a = float(sh["std_db"]), float(sh.get("block_std_db", sh["std_db"])), float(sh.get("block_db", 0.0))
+        return float(np.sqrt((1 - p) * s1 ** 2 + p * s2 ** 2 + p * (1 - p) * a * a))
+
+    @property
+    def shadowing_corr_m(self) -> float:
+        return float(self.params["shadowing"]["corr_m"])
 
     def mean_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """Ec/N0 (dB) without shadowing or fast fading: path loss, patterns, ground reflection, heading."""
@@ -313,28 +346,7 @@ class AfarChannel:
 
     def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """Ec/N0 (dB) of the pilot at the drone, before the receiver (no fast fading)."""
-        return self.mean_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.shadowing_db(e, n)
-
-    def fast_fading_db(self, t, e, n, rng: np.random.Generator | None = None):
-        """Fast fading (dB) at reading times ``t`` along a path: an AR(1) in time (correlation time tau_s,
-        for a hovering drone) mixed with white fading as the drone moves (weight exp(-step / corr_m)).
-        Deterministic for the channel's seed unless ``rng`` is given."""
-        ff = self.params["fast_fading"]
-        t = np.asarray(t, float)
-        if t.size == 0 or ff["std_db"] <= 0:
-            return np.zeros(t.shape)
-        rng = np.random.default_rng(self.fast_seed) if rng is None else rng
-        from scipy.signal import lfilter
-        dt = np.diff(t, prepend=t[0] - (t[1] - t[0] if t.size > 1 else 0.03276))
-        dt = np.maximum(dt, 1e-6)
-        step = np.hypot(np.diff(np.asarray(e, float), prepend=e[0]), np.diff(np.asarray(n, float), prepend=n[0]))
-        rho = float(np.exp(-np.median(dt) / max(ff["tau_s"], 1e-6)))
-        z1 = rng.standard_normal(t.size)
-        z2 = rng.standard_normal(t.size)
-        a = lfilter([np.sqrt(1 - rho * rho)], [1.0, -rho], z1)
-        a[0] = z1[0]
-        c = np.exp(-step / max(ff["corr_m"], 1e-6))
-        return ff["std_db"] * (np.sqrt(c) * a + np.sqrt(1.0 - c) * z2)
+        return self.mean_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.shadowing_db(e, n, alt)
 
     def doppler_hz(self, t, e, n, alt):
         """Doppler shift (Hz) along a path sampled at times t: -(d range / dt) / wavelength."""
@@ -363,5 +375,5 @@ class AfarChannel:
         d = self.draw
         return {"rover_e": self.rover[0], "rover_n": self.rover[1], "link_db": d.link_db,
                 "power_offset_db": d.power_offset_db, "ppm": d.ppm, "cfo_hz": d.cfo_hz,
-                "shadow_std_db": self.shadow.std, "shadow_corr_m": self.shadow.corr_m,
+                "shadow_std_db": self.shadowing_std_db(), "shadow_corr_m": self.shadowing_corr_m,
                 "exponent": self.params["path_loss"]["exponent"]}

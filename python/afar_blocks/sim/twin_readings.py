@@ -33,32 +33,44 @@ from ..core.waveform import AFAR_PILOT, PilotSpec
 from .channel import AfarChannel
 
 SOUNDER_DEFAULTS = {
-    "m_eff": 15195.0,        # effective number of independent noise lags the peak search sees (oversampled x16)
+    "m_noise": 4094.0,       # chip-spaced lags the peak search sees besides the pilot's
     "far_lags": 1000,        # c[2000:3000]
-    "power_scale_db": 0.0,   # power_db = 20 log10 |c1+c2+c3| (correlation with the unit pilot period) + this
-    "cfo_search_hz": 10000.0,
+    "detect_threshold_db": 10.0,  # pn_sounder's detection: |peak|^2 over the lag noise variance
+    "noise_lags": 4078,      # lags more than 8 chips from the peak, where the sounder measures the noise
+    "power_scale_db": 0.0,   # extra dB on power_db (0: pn_sounder's convention, clean power = rss + 72.24)
     "cfo_k": 1.0,
     "delay_k": 1.0,
-    "t_offset_periods": 0.5,  # a reading's time stamp: start of its period + this many periods
+    "t_offset_periods": 0.5,  # a reading's time stamp: start of its window + this many periods
 }
 
 
 @lru_cache(maxsize=8)
 def pilot_constants(spec: PilotSpec = AFAR_PILOT) -> dict:
-    """The pilot's correlation constants: energy of one period, per-sample power, the sidelobe at one chip
-    and the complex mean of the 1000 far chip-spaced lags (both relative to the peak)."""
+    """The pilot's correlation constants (the sounder's template is the pilot's own pulse, so the clean
+    correlation is the raised-cosine-shaped m-sequence autocorrelation): energy of one period, per-sample power,
+    the sidelobe one chip away and the complex mean of the 1000 far chip-spaced lags (relative to the peak),
+    the clean correlation at half-chip lags within +-2 chips (relative to the peak) and the correlation of
+    the noise between those lags."""
     p = spec.period.astype(np.complex128)
     sps = spec.samples_per_chip
     ep = float(np.sum(np.abs(p) ** 2))
     c = np.fft.ifft(np.fft.fft(p) * np.conj(np.fft.fft(p)))
     cc = c[(sps * np.arange(-2, spec.chips - 2)) % p.size]  # peak at lag 0 -> index 2
     peak = cc[2].real
+    half = np.arange(-4, 5) * (sps // 2)
+    shape = (c[half % p.size].real / peak)
+    # noise through the correlation with the pilot: its covariance between lags is the pilot's autocorrelation
+    lag = half[:, None] - half[None, :]
+    cov = c[lag % p.size].real / peak
     return {
         "n_chips": spec.chips,
         "energy": ep,
         "sample_power": float(np.mean(np.abs(p) ** 2)),
         "side": float((cc[1].real + cc[3].real) / (2 * peak)),
         "far": float(np.mean(cc[2000:3000]).real / peak),
+        "half_shape": tuple(shape.tolist()),
+        "kappa": float(np.sum(shape ** 2)),
+        "half_chol": tuple(map(tuple, np.linalg.cholesky(cov + 1e-9 * np.eye(half.size)).tolist())),
         "period_s": spec.period_s,
         "period_samples": spec.period_samples,
         "samp_rate": spec.samp_rate,
@@ -73,86 +85,195 @@ def clip_iq(x, level: float = 1.0):
 
 @lru_cache(maxsize=8)
 def _clip_table(spec: PilotSpec = AFAR_PILOT, level: float = 1.0):
-    """Effective pilot amplitude after the I/Q clipper, as a function of the amplitude before it (the
-    projection of clip(a e^{j th} p) on e^{j th} p, averaged over carrier phases)."""
-    p = spec.period[: 16 * 1024].astype(np.complex128)
-    amps_db = np.linspace(-40.0, 40.0, 161)
-    amps = 10 ** (amps_db / 20) * level
-    ph = np.exp(1j * np.linspace(0, np.pi / 2, 8, endpoint=False))
-    out = np.empty_like(amps)
-    e = np.sum(np.abs(p) ** 2)
-    for i, a in enumerate(amps):
-        x = a * ph[:, None] * p[None, :]
-        y = clip_iq(x, level)
-        out[i] = np.mean(np.real(np.sum(y * np.conj(ph[:, None] * p[None, :]), axis=1))) / e
-    return amps_db, 20 * np.log10(np.maximum(out, 1e-12))
+    """The I/Q clipper's effect on the pilot's correlation, against the pilot's amplitude a before it (dB re
+    ``level``; the carrier turning through all phases over the period, as a carrier offset makes it): the
+    peak's gain, the variance of the distortion over the lags away from the peak as white-equivalent noise
+    power per sample (what the sounder's noise estimate sees), and the complex mean of the far lags relative
+    to the peak (the quality's denominator). One FFT of a period per tabulated amplitude."""
+    p = spec.period.astype(np.complex128)
+    L = p.size
+    sps = spec.samples_per_chip
+    nch = spec.chips
+    ramp = np.exp(2j * np.pi * 97.37 * np.arange(L) / L)
+    P = np.conj(np.fft.fft(p))
+    e = float(np.sum(np.abs(p) ** 2))
+    amps_db = np.arange(-12.0, 41.0, 1.0)
+    gain, dist, far, p3 = (np.empty_like(amps_db) for _ in range(4))
+    k = np.arange(nch)
+    away = np.abs((k + nch // 2) % nch - nch // 2) > 8
+    for i, adb in enumerate(amps_db):
+        a = 10 ** (adb / 20) * level
+        y = clip_iq(a * p * ramp, level) * np.conj(ramp)
+        c = np.fft.ifft(np.fft.fft(y) * P)[::sps]  # chip-spaced lags, peak at 0
+        pk = c[0]
+        gain[i] = abs(pk) / (a * e)
+        co = c[away]
+        dist[i] = float(np.mean(np.abs(co - co.mean()) ** 2)) / e
+        cr = np.roll(c, 2)
+        far[i] = abs(np.mean(cr[2000:3000])) / abs(pk)
+        p3[i] = 20 * np.log10(abs(cr[1] + cr[2] + cr[3]) / abs(pk))
+    p3 -= p3[0]  # relative to an unclipped pilot
+    return (amps_db + 20 * np.log10(level), 20 * np.log10(np.maximum(gain, 1e-12)),
+            10 * np.log10(np.maximum(dist, 1e-30)), far, p3)
 
 
 def clipped_amplitude_db(amp_db, level: float = 1.0, spec: PilotSpec = AFAR_PILOT):
-    """Pilot amplitude (dB re 1) after the clipper, for amplitudes (dB re 1) before it."""
-    a_db, o_db = _clip_table(spec, level)
+    """For pilot amplitudes ``amp_db`` (20 log10 a) before the clipper: the amplitude after it (dB), the
+    distortion as white-equivalent noise (dBFS per sample), the far lags' mean relative to the peak and the
+    change (dB) of the three-lag sum relative to the peak."""
+    a_db, g_db, d_db, far, p3 = _clip_table(spec, level)
     amp_db = np.asarray(amp_db, float)
-    lin = amp_db < a_db[0]
-    out = np.interp(amp_db, a_db, o_db)
-    return np.where(lin, amp_db, out)
+    lo = amp_db < a_db[0]
+    hi = amp_db > a_db[-1]  # hard limiting: the output no longer grows
+    out = np.where(lo, amp_db, np.where(hi, a_db[-1] + g_db[-1], amp_db + np.interp(amp_db, a_db, g_db)))
+    dist = np.where(lo, -300.0, np.interp(amp_db, a_db, d_db))
+    f = np.where(lo, far[0], np.interp(amp_db, a_db, far))
+    q = np.where(lo, 0.0, np.interp(amp_db, a_db, p3))
+    return out, dist, f, q
 
 
 def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, power_offset_db: float = 0.0,
-                     rx_gain_db: float = 0.0, clip: float = 1.0, cfo_hz=0.0, delay_samples=0.0,
+                     rx_gain_db: float = 0.0, clip: float = 1.0, cfo_hz=0.0, delay_samples=0.0, inr_db=None,
                      sounder: dict | None = None, spec: PilotSpec = AFAR_PILOT) -> dict:
     """The sounder's readings for pilots received at Ec/N0 ``ecn0_db`` (before the receiver's clipper) with
-    thermal noise at ``noise_dbfs`` per complex sample, the stream then scaled by ``power_offset_db``.
-    Returns arrays power_db, quality_db, snr_db, rss_dbfs, cfo_hz, delay_samples and locked (bool)."""
+    thermal noise at ``noise_dbfs`` per complex sample (plus white interference ``inr_db`` above it, per
+    reading, where given), the stream then scaled by ``power_offset_db``.
+
+    Returns arrays power_db, quality_db, snr_db, rss_dbfs, cfo_hz, delay_samples (the last four NaN where the
+    pilot is not detected, as pn_sounder gives them), detected and locked (the pilot's lag won the peak)."""
     s = dict(SOUNDER_DEFAULTS, **(sounder or {}))
     k = pilot_constants(spec)
-    ecn0_db = np.asarray(ecn0_db, float)
+    ecn0_db = np.atleast_1d(np.asarray(ecn0_db, float))
     n = ecn0_db.size
     nch = k["n_chips"]
     sps_db = 10 * np.log10(spec.samples_per_chip)
-    # amplitude scale of the pilot (rx = a * period): a^2 * sample_power = noise power * EcN0 / sps
+    # the noise (thermal + interference) per complex sample, dBFS
+    nz_db = np.full(n, float(noise_dbfs))
+    if inr_db is not None:
+        inr = np.broadcast_to(np.asarray(inr_db, float), (n,))
+        nz_db = nz_db + 10 * np.log10(1.0 + 10 ** (np.nan_to_num(inr, nan=-300.0) / 10))
+    # amplitude of the pilot (rx = a * period): a^2 * sample_power = thermal noise power * Ec/N0 / sps
     amp_db = noise_dbfs + ecn0_db - sps_db - 10 * np.log10(k["sample_power"])  # 20 log10(a)
-    amp_eff_db = clipped_amplitude_db(amp_db, clip, spec)
-    noise_var = 10 ** (noise_dbfs / 10)
-    # peak SNR of the correlation: |a E|^2 / (sigma^2 E)
-    rho = 10 ** (2 * amp_eff_db / 20) * k["energy"] / noise_var
+    if clip > 0:
+        amp_eff_db, dist_db, far_ratio, p3_db = clipped_amplitude_db(amp_db, clip, spec)
+    else:
+        amp_eff_db, dist_db, far_ratio, p3_db = amp_db, np.full(n, -300.0), np.full(n, abs(k["far"])), np.zeros(n)
+    rss_true = amp_eff_db + 10 * np.log10(k["sample_power"])      # the pilot's power after the clipper, dBFS
+    # clipping distortion: the sounder's noise estimate sees it, the lags' random part is the noise alone
+    nz_th = nz_db
+    nz_db = 10 * np.log10(10 ** (nz_db / 10) + 10 ** (dist_db / 10))
+    f_th = 10 ** ((nz_th - nz_db) / 10)
+    # peak SNR of the correlation |a E|^2 / (sigma^2 E); normalised units: unit noise variance per lag
+    rho = 10 ** ((rss_true - nz_db) / 10) * nch * spec.samples_per_chip
     sr = np.sqrt(rho)
-    th = rng.uniform(0, 2 * np.pi, n)
-    ph = np.exp(1j * th)
+    ph = np.exp(1j * rng.uniform(0, 2 * np.pi, n))
 
     def cn(var, size=n):
-        return np.sqrt(var / 2) * (rng.standard_normal(size) + 1j * rng.standard_normal(size))
+        return np.sqrt(var * f_th / 2) * (rng.standard_normal(size) + 1j * rng.standard_normal(size))
 
-    c2 = sr * ph + cn(1.0)
-    c1 = k["side"] * sr * ph + cn(1.0)
-    c3 = k["side"] * sr * ph + cn(1.0)
-    far = k["far"] * sr * ph + cn(1.0 / s["far_lags"])
-    # strongest noise lag elsewhere: max of M exponentials
-    u2 = np.log(s["m_eff"]) + rng.gumbel(0.0, 1.0, n)
+    # the 9 half-chip lags within +-2 chips of the code phase (index 4: the peak, 2 and 6: one chip away)
+    shape = np.asarray(k["half_shape"])
+    chol = np.asarray(k["half_chol"])
+    w = ((rng.standard_normal((n, shape.size)) + 1j * rng.standard_normal((n, shape.size))) / np.sqrt(2) @ chol.T
+         * np.sqrt(f_th)[:, None])
+    lags = sr[:, None] * ph[:, None] * shape[None, :] + w
+    c1, c2, c3 = lags[:, 2], lags[:, 4], lags[:, 6]
+    far = -far_ratio * sr * ph + cn(1.0 / s["far_lags"])  # the m-sequence's -1 sidelobe (distorted by clipping)
+    noise_hat = rng.chisquare(2 * s["noise_lags"], n) / (2 * s["noise_lags"])
+    detected = np.abs(c2) ** 2 / noise_hat >= 10 ** (s["detect_threshold_db"] / 10)
+    # the strongest of the other chip-spaced lags (noise only): max of M exponentials
+    u2 = np.log(s["m_noise"]) + rng.gumbel(0.0, 1.0, n)
     u = np.sqrt(np.maximum(u2, 1e-9))
-    locked = np.abs(c2) >= u
+    locked = detected | (np.abs(c2) >= u)
     peak_noise = np.abs(u * np.exp(1j * rng.uniform(0, 2 * np.pi, n)) + cn(2.0))
-    peak3 = np.where(locked, np.abs(c1 + c2 + c3), peak_noise)
+    peak3 = np.where(locked, np.abs(c1 + c2 + c3) * 10 ** (p3_db / 20), peak_noise)
     in_window = rng.uniform(size=n) < s["far_lags"] / nch
     far = np.where(~locked & in_window, far + c2 / s["far_lags"], far)
     quality = 20 * np.log10(peak3) - 20 * np.log10(np.maximum(np.abs(far), 1e-12))
-    corr_unit_db = 10 * np.log10(noise_var * k["energy"])  # one unit of normalised correlation, in dB
-    power = 20 * np.log10(peak3) + corr_unit_db + s["power_scale_db"] + power_offset_db - rx_gain_db
-    # noise energy per lag from the far window (chi-square with 2 * far_lags degrees of freedom)
-    noise_hat = rng.chisquare(2 * s["far_lags"], n) / (2 * s["far_lags"])
-    pk_energy = np.where(locked, np.abs(c2) ** 2, u2)
-    rho_hat = np.maximum(pk_energy - noise_hat, 1e-3 * noise_hat)
-    snr = 10 * np.log10(rho_hat / noise_hat) - 10 * np.log10(nch)
-    rss = snr + noise_dbfs - sps_db + power_offset_db
-    # estimation noise of CFO (phase of two half-period correlations) and code phase
+    # one unit of normalised correlation in power_db: clean power = rss + 20 log10(N (1 + 2 side))
+    unit_db = nz_db + 10 * np.log10(nch) - sps_db
+    power = 20 * np.log10(peak3) + unit_db + s["power_scale_db"] + power_offset_db - rx_gain_db
+    # pilot energy within +-2 chips less the noise there, over the lag noise (pn_sounder's Ec/N0)
+    p_hat = (np.sum(np.abs(lags) ** 2, axis=1) - shape.size * noise_hat) / k["kappa"]
+    good = detected & (p_hat > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        snr = np.where(good, 10 * np.log10(np.maximum(p_hat, 1e-30) / noise_hat) - 10 * np.log10(nch), np.nan)
+        rss = np.where(good, rss_true + 10 * np.log10(np.maximum(p_hat, 1e-30) / np.maximum(rho, 1e-30)), np.nan)
+    rss = rss + power_offset_db
+    # estimation noise of the carrier (two halves of the period) and of the code phase
     rho_s = np.maximum(rho, 1e-6)
     sd_cfo = s["cfo_k"] * np.sqrt(2.0 / rho_s) / (np.pi * k["period_s"])
-    sd_del = s["delay_k"] * k["sps"] / (np.pi * np.sqrt(rho_s))
+    sd_del = s["delay_k"] * k["sps"] / (np.pi * np.sqrt(2 * rho_s))
     cfo = np.asarray(cfo_hz, float) + sd_cfo * rng.standard_normal(n)
     dly = np.asarray(delay_samples, float) + sd_del * rng.standard_normal(n)
-    cfo = np.where(locked, cfo, rng.uniform(-s["cfo_search_hz"], s["cfo_search_hz"], n))
-    dly = np.where(locked, np.mod(dly, k["period_samples"]), rng.uniform(0, k["period_samples"], n))
+    cfo = np.where(detected, cfo, np.nan)
+    dly = np.where(detected, np.mod(dly, k["period_samples"]), np.nan)
     return {"power_db": power, "quality_db": quality, "snr_db": snr, "rss_dbfs": rss, "cfo_hz": cfo,
-            "delay_samples": dly, "locked": locked}
+            "delay_samples": dly, "detected": detected, "locked": locked}
+
+
+class Interference:
+    """Interference seen by the receiver, as INR (dB over the thermal noise) per reading time: random episodes
+    (the records show, on every flight, spells of a few seconds where quality falls to noise-like values while
+    the power holds: strong in-band interference) and explicit bursts (the fault hook). Episodes alternate
+    with quiet spells (exponential lengths, mean ``mean_s`` and the ``duty`` share of the time); within an
+    episode each reading's INR is drawn from N(inr_db_mean, inr_db_std). Deterministic for its generator."""
+
+    def __init__(self, params: dict | None, rng: np.random.Generator):
+        p = dict({"duty": 0.0, "mean_s": 5.0, "inr_db_mean": 25.0, "inr_db_std": 10.0}, **(params or {}))
+        self.duty = float(p["duty"])
+        self.mean_s = float(p["mean_s"])
+        self.mu = float(p["inr_db_mean"])
+        self.sd = float(p["inr_db_std"])
+        self.rng = rng
+        self._ep_rng = np.random.default_rng(rng.integers(2**63 - 1))
+        self._starts = np.zeros(0)
+        self._ends = np.zeros(0)
+        self._horizon = 0.0
+        self.bursts: list[tuple[float, float, float]] = []
+
+    def add_burst(self, start_s: float, duration_s: float, inr_db: float) -> None:
+        if not duration_s > 0:
+            raise ValueError("interference duration must be positive")
+        self.bursts.append((float(start_s), float(start_s) + float(duration_s), float(inr_db)))
+
+    def _extend(self, t_max: float) -> None:
+        if self.duty <= 0:
+            return
+        quiet = self.mean_s * (1 - self.duty) / max(self.duty, 1e-9)
+        st, en = list(self._starts), list(self._ends)
+        t = self._horizon if not en else en[-1]
+        while t <= t_max:
+            t0 = t + self._ep_rng.exponential(quiet)
+            t1 = t0 + self._ep_rng.exponential(self.mean_s)
+            st.append(t0)
+            en.append(t1)
+            t = t1
+        self._starts, self._ends = np.array(st), np.array(en)
+        self._horizon = t
+
+    def in_episode(self, t) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, float))
+        if self.duty <= 0 or t.size == 0:
+            return np.zeros(t.shape, bool)
+        self._extend(float(t.max()) + 60.0)
+        i = np.searchsorted(self._starts, t, side="right") - 1
+        return (i >= 0) & (t < self._ends[np.maximum(i, 0)])
+
+    def inr_db(self, t) -> np.ndarray | None:
+        """INR (dB) at these times (NaN: none); None when there is no interference at all."""
+        t = np.atleast_1d(np.asarray(t, float))
+        if self.duty <= 0 and not self.bursts:
+            return None
+        lin = np.zeros(t.shape)
+        ep = self.in_episode(t)
+        if ep.any():
+            lin[ep] += 10 ** ((self.mu + self.sd * self.rng.standard_normal(int(ep.sum()))) / 10)
+        for b0, b1, inr in self.bursts:
+            sel = (t >= b0) & (t < b1)
+            lin[sel] += 10 ** (inr / 10)
+        with np.errstate(divide="ignore"):
+            return np.where(lin > 0, 10 * np.log10(np.maximum(lin, 1e-300)), np.nan)
 
 
 def _interp_state(t, ts, *cols):
@@ -183,8 +304,22 @@ class ReadingTwin:
         self.noise_dbfs = float(rx["noise_dbfs"])
         self.clip = float(rx["clip"])
         self.rx_gain_db = float(rx.get("rx_gain_db", 0.0))
-        self._ff_state = None  # (last AR value, last e, last n, last t)
+        self._ff_state = None  # (last AR value, last e, last n)
+        r3 = np.random.default_rng(np.random.SeedSequence([channel.fast_seed % (2**32), 0x1F]))
+        self.interference = Interference(rx.get("interference"), r3)
+        self.gaps: list[tuple[float, float]] = []
         self.period_s = spec.period_s
+
+    def add_interference(self, start_s: float, duration_s: float, inr_db: float) -> None:
+        """Fault hook: white interference ``inr_db`` above the thermal noise during [start_s, +duration_s)."""
+        self.interference.add_burst(start_s, duration_s, inr_db)
+
+    def add_gap(self, t_s: float, n_samples: int) -> None:
+        """Fault hook: a sample-stream gap of ``n_samples`` at ``t_s``: the readings whose PN period overlaps
+        it are not produced (``readings`` leaves them out)."""
+        if int(n_samples) <= 0:
+            raise ValueError("a gap drops at least one sample")
+        self.gaps.append((float(t_s), float(t_s) + int(n_samples) / self.spec.samp_rate))
 
     def times(self, t_start: float, t_end: float) -> np.ndarray:
         """Reading times in [t_start, t_end): one per PN period on the grid of periods since t = 0."""
@@ -192,10 +327,15 @@ class ReadingTwin:
         k1 = int(np.ceil(t_end / self.period_s - self.sounder["t_offset_periods"] - 1e-9))
         return (np.arange(k0, k1) + self.sounder["t_offset_periods"]) * self.period_s
 
-    def _fast(self, t, e, n):
+    def fast_fading(self, t, e, n):
+        """Fast fading (dB) at these reading times along the path: an AR(1) in time (tau_s) while hovering,
+        white as the drone moves (weight exp(-step / corr_m) on the AR part). Advances the process."""
         ff = self.channel.params["fast_fading"]
+        t = np.atleast_1d(np.asarray(t, float))
+        e = np.broadcast_to(np.asarray(e, float), t.shape)
+        n = np.broadcast_to(np.asarray(n, float), t.shape)
         m = t.size
-        if m == 0 or ff["std_db"] <= 0:
+        if m == 0 or (ff["std_db"] <= 0 and ff.get("hover_std_db", 0.0) <= 0):
             return np.zeros(m)
         rho = float(np.exp(-self.period_s / max(ff["tau_s"], 1e-6)))
         z1 = self._ff_rng.standard_normal(m)
@@ -209,12 +349,13 @@ class ReadingTwin:
         step = np.hypot(np.diff(e, prepend=e_prev), np.diff(n, prepend=n_prev))
         c = np.exp(-step / max(ff["corr_m"], 1e-6))
         self._ff_state = (float(a[-1]), float(e[-1]), float(n[-1]))
-        return ff["std_db"] * (np.sqrt(c) * a + np.sqrt(1.0 - c) * z2)
+        hover = float(ff.get("hover_std_db", ff["std_db"]))
+        return np.sqrt(c) * hover * a + np.sqrt(1.0 - c) * float(ff["std_db"]) * z2
 
     def ecn0_db(self, t, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """The Ec/N0 (dB) at the receiver input for these readings, fast fading included (advances the
         fading state)."""
-        return self.channel.ecn0_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self._fast(t, e, n)
+        return self.channel.ecn0_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.fast_fading(t, e, n)
 
     def readings(self, t, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, *, vel=None) -> dict:
         """Readings at times ``t`` (arrays; the drone's true ENU position, altitude above the rover's ground,
@@ -236,9 +377,16 @@ class ReadingTwin:
         dly = ch.delay_samples(t, e, n, alt, self.spec.period_samples)
         r = sounder_readings(ecn0, self.noise_dbfs, self.rng, power_offset_db=ch.draw.power_offset_db,
                              rx_gain_db=self.rx_gain_db, clip=self.clip, cfo_hz=cfo, delay_samples=dly,
-                             sounder=self.sounder, spec=self.spec)
+                             inr_db=self.interference.inr_db(t), sounder=self.sounder, spec=self.spec)
         r["t"] = t
         r["ecn0_true_db"] = ecn0
+        if self.gaps:
+            half = 0.5 * self.period_s
+            keep = np.ones(t.shape, bool)
+            for g0, g1 in self.gaps:
+                keep &= ~((t + half > g0) & (t - half < g1))
+            if not keep.all():
+                r = {k: v[keep] for k, v in r.items()}
         return r
 
     def along(self, t_state, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, *, t_start=None,

@@ -1,0 +1,310 @@
+"""The IQ-level twin's core (pure numpy): the pilot's complex samples as the drone's B210 receives them.
+
+:class:`IqTwin` turns the drone's state over time (telemetry messages, interpolated; or a true-state callable
+such as ``VehicleSim.state_at``) into the received samples, chunk by chunk, through the same
+:class:`~afar_blocks.sim.channel.AfarChannel` the reading-level twin uses:
+
+    y[k] = clip_IQ( a[k] p(k - tau[k]) e^{j phi[k]} + w[k] + i[k] ) * 10^(power_offset_db / 20)
+
+- a[k]: the pilot's amplitude from the channel's Ec/N0 (path loss, patterns, two-ray, shadowing and blockage,
+  heading) evaluated every 2 ms along the path and interpolated in dB, times the fast fading (one value per
+  PN period, the reading-level twin's process);
+- p(k - tau): the periodic pilot (core/waveform), delayed by the code phase tau (flight's start phase,
+  propagation delay, sample-clock drift of the oscillator's ppm), linearly interpolated (16x oversampled);
+- phi: carrier offset (ppm x carrier) plus Doppler, integrated sample by sample (piecewise-constant frequency
+  per 2 ms);
+- w: thermal noise at ``receiver.noise_dbfs`` per complex sample; i: white interference, in random episodes
+  (``receiver.interference``, one INR per PN period, the reading-level twin's process) and bursts (fault hook);
+- clip_IQ: saturation of I and Q at full scale; the per-flight power offset scales the stream.
+
+Gaps (fault hook) drop samples: the time and the signal's phase move on as if they had been received, and the
+next sample is reported with its time (for an ``rx_time`` tag). Everything is deterministic per seed.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+
+import numpy as np
+
+from ..core.field import AFAR_FIELD
+from ..core.waveform import AFAR_PILOT, PilotSpec
+from .channel import AfarChannel, C_LIGHT
+from .twin_readings import ReadingTwin, clip_iq, pilot_constants
+
+KNOT = 4096  # samples between channel evaluations (2 ms at 2 Msps: 1 cm at 5 m/s)
+
+
+def _geom(phase0: float, step: float, n: int) -> np.ndarray:
+    """exp(1j * (phase0 + k * step)), k < n, as an outer product of two short exponentials."""
+    b = int(math.isqrt(max(n - 1, 0))) + 1
+    a = (n + b - 1) // b
+    hi = np.exp(1j * (phase0 + step * b * np.arange(a)))
+    lo = np.exp(1j * step * np.arange(b))
+    return np.multiply.outer(hi, lo).ravel()[:n].astype(np.complex64)
+
+
+class IqTwin:
+    """Received samples of one simulated flight. ``rover_lat``, ``rover_lon``: the transmitter; ``seed``; the
+    channel's ``params``/``overrides``/``link_db``/``power_offset_db``/``ppm`` (see AfarChannel); ``t0``:
+    mission time of the first sample; ``start_*``: the drone's position before any telemetry (default: the
+    launch point, on the ground); ``truth``: optional callable t -> state (attributes or keys lat, lon, alt_m,
+    heading_deg, pitch_deg, roll_deg, vn_mps, ve_mps, vd_mps) used instead of telemetry for the channel."""
+
+    def __init__(self, rover_lat: float, rover_lon: float, *, seed=0, params=None, overrides=None, t0: float = 0.0,
+                 start_lat=None, start_lon=None, start_alt_m: float = 0.0, link_db=None, power_offset_db=None,
+                 ppm=None, truth=None, spec: PilotSpec = AFAR_PILOT, frame=None, extrapolate_s: float = 1.0):
+        self.frame = AFAR_FIELD.frame if frame is None else frame
+        self.channel = AfarChannel.from_latlon(rover_lat, rover_lon, params=params, overrides=overrides, seed=seed,
+                                               frame=self.frame, link_db=link_db, power_offset_db=power_offset_db,
+                                               ppm=ppm)
+        self.spec = spec
+        self.fs = float(spec.samp_rate)
+        self.L = spec.period_samples
+        self.pilot = np.ascontiguousarray(spec.period.real.astype(np.float32))  # BPSK: the pilot is real
+        self.pilot_ext = np.concatenate([self.pilot, self.pilot[:1]])
+        k = pilot_constants(spec)
+        self._amp_ref_db = -10 * math.log10(spec.samples_per_chip) - 10 * math.log10(k["sample_power"])
+        rx = self.channel.params["receiver"]
+        self.noise_dbfs = float(rx["noise_dbfs"])
+        self.clip = float(rx["clip"])
+        self.gain = 10 ** (self.channel.draw.power_offset_db / 20)
+        self.sigma = 10 ** (self.noise_dbfs / 20)
+        # the samples' own noise stream, derived from the channel's seed (deterministic, independent)
+        self.rng = np.random.default_rng(np.random.SeedSequence([self.channel.fast_seed % (2**32), 0x1E7]))
+        self._fading = ReadingTwin(self.channel)  # its fast-fading process, one value per PN period
+        self._fade_vals: dict[int, float] = {}
+        self._inr_vals: dict[int, float] = {}
+        self._fade_next = None
+        self.truth = truth
+        self.extrapolate_s = float(extrapolate_s)
+        le, ln = self.frame.to_en(*(AFAR_FIELD.launch if start_lat is None else (start_lat, start_lon)))
+        self._start = (float(le), float(ln), float(start_alt_m))
+        self._tele = deque(maxlen=4096)  # (t, e, n, alt, yaw_unwrapped, pitch, roll, ve, vn, vu)
+        self.t0 = float(t0)
+        self.v = 0              # virtual sample index (received or dropped) of the next sample
+        self.emitted = 0
+        self.phase = self.channel.draw.phase0
+        self.bursts: list[tuple[float, float, float]] = []
+        self.gaps: list[tuple[float, int]] = []
+        self.dropped = 0
+        self._tag_next = True
+
+    # --- time
+    @property
+    def t(self) -> float:
+        """Mission time of the next sample."""
+        return self.t0 + self.v / self.fs
+
+    def set_time(self, t: float) -> None:
+        """Start at mission time ``t`` (before the first sample only)."""
+        if self.v:
+            raise RuntimeError("set_time only before the first sample")
+        self.t0 = float(t)
+
+    # --- inputs
+    def add_telemetry(self, d: dict) -> None:
+        """A ``telemetry`` dict (t, lat, lon, alt_m, heading_deg, vn/ve/vd_mps; optional pitch_deg, roll_deg).
+        Out-of-order or repeated times are ignored."""
+        t = float(d["t"])
+        lat, lon, alt = float(d["lat"]), float(d["lon"]), float(d["alt_m"])
+        if not all(map(math.isfinite, (t, lat, lon, alt))):
+            raise ValueError("telemetry with a non-finite t/lat/lon/alt_m")
+        if self._tele and t <= self._tele[-1][0]:
+            return
+        e, n = self.frame.to_en(lat, lon)
+        yaw = float(d.get("heading_deg", 0.0) or 0.0)
+        if self._tele:
+            prev = self._tele[-1][4]
+            yaw = prev + ((yaw - prev + 180.0) % 360.0 - 180.0)
+        self._tele.append((t, float(e), float(n), alt, yaw, float(d.get("pitch_deg", 0.0) or 0.0),
+                           float(d.get("roll_deg", 0.0) or 0.0), float(d.get("ve_mps", 0.0) or 0.0),
+                           float(d.get("vn_mps", 0.0) or 0.0), -float(d.get("vd_mps", 0.0) or 0.0)))
+
+    @property
+    def last_telemetry_t(self):
+        return self._tele[-1][0] if self._tele else None
+
+    def add_interference(self, start_s: float, duration_s: float, inr_db: float) -> None:
+        """White interference ``inr_db`` above the thermal noise during [start_s, start_s + duration_s)."""
+        if not duration_s > 0:
+            raise ValueError("interference duration must be positive")
+        self.bursts.append((float(start_s), float(start_s) + float(duration_s), float(inr_db)))
+
+    def add_gap(self, t_s: float, n_samples: int) -> None:
+        """Drop ``n_samples`` samples starting at mission time ``t_s`` (a stream gap, as an overflow)."""
+        if int(n_samples) <= 0:
+            raise ValueError("a gap drops at least one sample")
+        bisect.insort(self.gaps, (float(t_s), int(n_samples)))
+
+    # --- the drone's state
+    def state(self, t: np.ndarray):
+        """(e, n, alt, yaw, pitch, roll, ve, vn, vu) arrays at times t: the true state if given, else telemetry
+        interpolated (extrapolated with its velocity for up to extrapolate_s past the last point, then held)."""
+        t = np.asarray(t, float)
+        if self.truth is not None:
+            rows = []
+            for ti in t:
+                s = self.truth(float(ti))
+                if s is None:
+                    rows.append(None)
+                    continue
+                g = (lambda k, s=s: (s[k] if isinstance(s, dict) else getattr(s, k)))
+                e, n = self.frame.to_en(g("lat"), g("lon"))
+                rows.append((float(e), float(n), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
+                             g("ve_mps"), g("vn_mps"), -g("vd_mps")))
+            if all(r is not None for r in rows):
+                a = np.array(rows, float)
+                a[:, 3] = np.degrees(np.unwrap(np.radians(a[:, 3])))
+                return tuple(a.T)
+        if not self._tele:
+            z = np.zeros(t.shape)
+            return (z + self._start[0], z + self._start[1], z + self._start[2], z, z, z, z, z, z)
+        h = np.array(self._tele, float)
+        ts = h[:, 0]
+        out = [np.interp(t, ts, h[:, i]) for i in range(1, 10)]
+        last = h[-1]
+        beyond = t > ts[-1]
+        if beyond.any():
+            dt = np.clip(t[beyond] - ts[-1], 0.0, self.extrapolate_s)
+            out[0][beyond] = last[1] + last[7] * dt
+            out[1][beyond] = last[2] + last[8] * dt
+            out[2][beyond] = last[3] + last[9] * dt
+        return tuple(out)
+
+    # --- samples
+    def _fade_db(self, periods: np.ndarray, e_of, n_of) -> np.ndarray:
+        """Fast fading (dB) for PN-period indices (consecutive, increasing), computed once each in order."""
+        need = [p for p in np.unique(periods) if p not in self._fade_vals]
+        if need:
+            pt = self.t0 + (np.asarray(need, float) + 0.5) * self.spec.period_s
+            vals = self._fading.fast_fading(pt, e_of(pt), n_of(pt))
+            self._fade_vals.update(zip(need, vals))
+            if len(self._fade_vals) > 64:
+                keep = sorted(self._fade_vals)[-16:]
+                self._fade_vals = {k: self._fade_vals[k] for k in keep}
+        return np.array([self._fade_vals[p] for p in periods])
+
+    def _inr_db(self, periods: np.ndarray):
+        """INR (dB, NaN: none) of the random interference episodes for these PN periods (cached in order)."""
+        itf = self._fading.interference
+        if itf.duty <= 0:
+            return None
+        need = [p for p in periods if p not in self._inr_vals]
+        if need:
+            pt = self.t0 + (np.asarray(need, float) + 0.5) * self.spec.period_s
+            itf_b, itf.bursts = itf.bursts, []
+            vals = itf.inr_db(pt)
+            itf.bursts = itf_b
+            self._inr_vals.update(zip(need, vals))
+            if len(self._inr_vals) > 64:
+                keep = sorted(self._inr_vals)[-16:]
+                self._inr_vals = {k: self._inr_vals[k] for k in keep}
+        return np.array([self._inr_vals[p] for p in periods])
+
+    def _synth(self, v0: int, m: int) -> np.ndarray:
+        """m received samples at virtual indices v0.. (advances the carrier phase)."""
+        ch = self.channel
+        nk = max(2, int(math.ceil(m / KNOT)) + 1)
+        kv = np.linspace(v0, v0 + m, nk)
+        tk = self.t0 + kv / self.fs
+        e, n, alt, yaw, pitch, roll, ve, vn, vu = self.state(tk)
+        ecn0 = ch.ecn0_db(e, n, alt, np.mod(yaw, 360.0), pitch, roll)
+        amp_db = self.noise_dbfs + ecn0 + self._amp_ref_db
+        # code phase (unwrapped, samples) and carrier frequency at the knots
+        _, d3, _ = ch.geometry(e, n, alt)
+        tau = ch.draw.delay0_samples + d3 / C_LIGHT * self.fs + ch.draw.ppm * 1e-6 * self.fs * (tk - self.t0)
+        de, dn, dz = e - ch.rover[0], n - ch.rover[1], alt - ch.rover_h
+        rr = (ve * de + vn * dn + vu * dz) / np.maximum(d3, 1e-6)
+        freq = ch.draw.cfo_hz - rr / ch.wavelength
+        idx = np.arange(m, dtype=np.float64)
+        step = (kv[1] - kv[0]) if nk > 1 else float(m)
+        pos = idx / step
+        amp = np.interp(pos, np.arange(nk), amp_db)
+        # fast fading, one value per PN period of the mission clock
+        pidx = np.floor((v0 + idx) / self.L).astype(np.int64)
+        p_first, p_last = int(pidx[0]), int(pidx[-1])
+        pers = np.arange(p_first, p_last + 1)
+        fade = self._fade_db(pers, lambda tt: np.interp(tt, tk, e), lambda tt: np.interp(tt, tk, n))
+        amp = amp + fade[pidx - p_first]
+        a = np.power(10.0, amp / 20.0).astype(np.float32)
+        # pilot delayed by tau (linear interpolation of the 16x oversampled period)
+        tau_s = np.interp(pos, np.arange(nk), tau)
+        x = (v0 + idx) - tau_s
+        i0 = np.floor(x)
+        mu = (x - i0).astype(np.float32)
+        i0 = np.mod(i0.astype(np.int64), self.L)
+        p = self.pilot_ext[i0] * (1 - mu) + self.pilot_ext[i0 + 1] * mu
+        sig = (a * p).astype(np.complex64)
+        # carrier: piecewise-constant frequency per knot interval, integrated
+        rot = np.empty(m, np.complex64)
+        ph = self.phase
+        for j in range(nk - 1):
+            lo, hi = int(round(j * step)), min(m, int(round((j + 1) * step)))
+            if hi <= lo:
+                continue
+            w = 2 * math.pi * 0.5 * (freq[j] + freq[j + 1]) / self.fs
+            rot[lo:hi] = _geom(ph, w, hi - lo)
+            ph = (ph + w * (hi - lo)) % (2 * math.pi)
+        self.phase = ph
+        sig *= rot
+        # noise, interference, clipper, offset
+        s = np.float32(self.sigma / math.sqrt(2))
+        noise = self.rng.standard_normal(2 * m, dtype=np.float32).view(np.complex64) * s
+        y = sig + noise
+        # interference: random episodes (one INR per PN period, the reading twin's process) and bursts
+        inr_p = self._inr_db(pers)
+        lin = np.zeros(m)
+        if inr_p is not None and np.isfinite(inr_p).any():
+            lin += np.nan_to_num(10 ** (inr_p / 10), nan=0.0)[pidx - p_first]
+        if self.bursts:
+            tt = self.t0 + (v0 + idx) / self.fs
+            for b0, b1, inr in self.bursts:
+                if b1 <= tt[0] or b0 > tt[-1]:
+                    continue
+                lin[(tt >= b0) & (tt < b1)] += 10 ** (inr / 10)
+        if lin.any():
+            sel = np.flatnonzero(lin > 0)
+            si = (self.sigma * np.sqrt(lin[sel] / 2)).astype(np.float32)
+            y[sel] += self.rng.standard_normal(2 * sel.size, dtype=np.float32).view(np.complex64) * si
+        if self.clip > 0:
+            yr = y.view(np.float32)
+            np.clip(yr, -self.clip, self.clip, out=yr)
+        if self.gain != 1.0:
+            y *= np.float32(self.gain)
+        return y
+
+    def generate(self, n: int):
+        """The next ``n`` output samples and the time tags [(offset, t)] to attach (the first sample of the
+        stream and the first after each gap)."""
+        out = np.empty(n, np.complex64)
+        tags = []
+        done = 0
+        while done < n:
+            if self._tag_next:
+                tags.append((done, self.t))
+                self._tag_next = False
+            # next gap inside what is left?
+            want = n - done
+            if self.gaps:
+                g_t, g_n = self.gaps[0]
+                g_v = int(round((g_t - self.t0) * self.fs))
+                if g_v <= self.v:
+                    self.gaps.pop(0)
+                    # the dropped samples are synthesised (the phase and the fading move on) but not output
+                    left = g_n
+                    while left > 0:
+                        k = min(left, 1 << 20)
+                        self._synth(self.v, k)
+                        self.v += k
+                        left -= k
+                    self.dropped += g_n
+                    self._tag_next = True
+                    continue
+                want = min(want, g_v - self.v)
+            out[done:done + want] = self._synth(self.v, want)
+            self.v += want
+            done += want
+            self.emitted += want
+        return out, tags
