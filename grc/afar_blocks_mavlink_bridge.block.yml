@@ -45,14 +45,14 @@ parameters:
 - id: on_violation
   label: Outside Geofence
   dtype: enum
-  default: clip
-  options: [clip, refuse]
+  default: '"clip"'
+  options: ['"clip"', '"refuse"']
   option_labels: [Clip, Refuse]
 - id: hold_mode
   label: Hold Mode
   dtype: enum
-  default: loiter
-  options: [loiter, brake]
+  default: '"loiter"'
+  options: ['"loiter"', '"brake"']
   option_labels: [LOITER, BRAKE]
 - id: lat_min
   label: Box Lat Min

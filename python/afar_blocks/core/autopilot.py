@@ -330,7 +330,7 @@ class AutopilotBridge:
         """A snapshot of the counters (messages in and out, ignored input, targets, commands, link losses)."""
         with self._lock:
             c = dict(self.counters)
-        c["signing_rejected"] = self._mav.signing.reject_count + self._mav.signing.badsig_count
+        c["signing_rejected"] = c.get("bad_signature", 0)
         c["inbox_dropped"] = self._inbox_dropped
         return c
 

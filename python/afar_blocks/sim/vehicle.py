@@ -339,7 +339,7 @@ class VehicleSim:
             c = dict(self.counters)
             c.update(t_boot=self._tb, wall_s=time.monotonic() - self._wall_t0 if self._thread else 0.0,
                      streams={k: v for k, v in self._streams.items() if v},
-                     signing_rejected=self._mav.signing.reject_count + self._mav.signing.badsig_count)
+                     signing_rejected=self.counters["rx_bad_signature"])
         return c
 
     # -- vehicle state ---------------------------------------------------------------------------------------
@@ -883,7 +883,10 @@ class VehicleSim:
     def _handle(self, m):
         typ = m.get_type()
         if typ == "BAD_DATA":
-            self.counters["rx_bad"] += 1
+            if "signature" in str(getattr(m, "reason", "")).lower():
+                self.counters["rx_bad_signature"] += 1  # unsigned or wrongly signed while signing is on
+            else:
+                self.counters["rx_bad"] += 1
             return
         if typ.startswith("UNKNOWN_"):
             self.counters["rx_unknown"] += 1
