@@ -70,6 +70,7 @@ class IqTwin:
         self.noise_dbfs = float(rx["noise_dbfs"])
         self.clip = float(rx["clip"])
         self.gain = 10 ** (self.channel.draw.power_offset_db / 20)
+        self._band_taps = np.asarray(k["band_taps"], np.float32)
         self.sigma = 10 ** (self.noise_dbfs / 20)
         # the samples' own noise stream, derived from the channel's seed (deterministic, independent)
         self.rng = np.random.default_rng(np.random.SeedSequence([self.channel.fast_seed % (2**32), 0x1E7]))
@@ -265,9 +266,11 @@ class IqTwin:
                     continue
                 lin[(tt >= b0) & (tt < b1)] += 10 ** (inr / 10)
         if lin.any():
-            sel = np.flatnonzero(lin > 0)
-            si = (self.sigma * np.sqrt(lin[sel] / 2)).astype(np.float32)
-            y[sel] += self.rng.standard_normal(2 * sel.size, dtype=np.float32).view(np.complex64) * si
+            # in-band interference: white noise of density lin x the thermal's, through the pilot's pulse filter
+            from scipy.signal import oaconvolve
+            wi = self.rng.standard_normal(2 * m, dtype=np.float32).view(np.complex64)
+            wi *= (self.sigma * np.sqrt(lin / 2)).astype(np.float32)
+            y += oaconvolve(wi, self._band_taps, mode="same").astype(np.complex64)
         if self.clip > 0:
             yr = y.view(np.float32)
             np.clip(yr, -self.clip, self.clip, out=yr)

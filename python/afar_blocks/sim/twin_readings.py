@@ -41,6 +41,7 @@ SOUNDER_DEFAULTS = {
     "cfo_k": 1.0,
     "delay_k": 1.0,
     "t_offset_periods": 0.5,  # a reading's time stamp: start of its window + this many periods
+    "clip_far_noise": 0.07,  # share of the clipping distortion that varies per period (fitted on pn_sounder)
 }
 
 
@@ -62,7 +63,12 @@ def pilot_constants(spec: PilotSpec = AFAR_PILOT) -> dict:
     # noise through the correlation with the pilot: its covariance between lags is the pilot's autocorrelation
     lag = half[:, None] - half[None, :]
     cov = c[lag % p.size].real / peak
+    # interference is in-band: white noise through the pilot's own pulse filter at unit passband gain;
+    # band_share is its total power per unit of in-band density (~ the band over the sample rate)
+    h = spec.taps / np.max(np.abs(np.fft.fft(spec.taps, 8192)))
     return {
+        "band_taps": tuple(h.tolist()),
+        "band_share": float(np.sum(h ** 2)),
         "n_chips": spec.chips,
         "energy": ep,
         "sample_power": float(np.mean(np.abs(p) ** 2)),
@@ -98,13 +104,15 @@ def _clip_table(spec: PilotSpec = AFAR_PILOT, level: float = 1.0):
     P = np.conj(np.fft.fft(p))
     e = float(np.sum(np.abs(p) ** 2))
     amps_db = np.arange(-12.0, 41.0, 1.0)
-    gain, dist, far, p3 = (np.empty_like(amps_db) for _ in range(4))
+    gain, dist, far, p3, e9 = (np.empty_like(amps_db) for _ in range(5))
     k = np.arange(nch)
     away = np.abs((k + nch // 2) % nch - nch // 2) > 8
     for i, adb in enumerate(amps_db):
         a = 10 ** (adb / 20) * level
         y = clip_iq(a * p * ramp, level) * np.conj(ramp)
-        c = np.fft.ifft(np.fft.fft(y) * P)[::sps]  # chip-spaced lags, peak at 0
+        cf = np.fft.ifft(np.fft.fft(y) * P)
+        c = cf[::sps]  # chip-spaced lags, peak at 0
+        e9[i] = 10 * np.log10(np.sum(np.abs(cf[(np.arange(-4, 5) * (sps // 2)) % L]) ** 2) / abs(cf[0]) ** 2)
         pk = c[0]
         gain[i] = abs(pk) / (a * e)
         co = c[away]
@@ -113,15 +121,16 @@ def _clip_table(spec: PilotSpec = AFAR_PILOT, level: float = 1.0):
         far[i] = abs(np.mean(cr[2000:3000])) / abs(pk)
         p3[i] = 20 * np.log10(abs(cr[1] + cr[2] + cr[3]) / abs(pk))
     p3 -= p3[0]  # relative to an unclipped pilot
+    e9 -= e9[0]
     return (amps_db + 20 * np.log10(level), 20 * np.log10(np.maximum(gain, 1e-12)),
-            10 * np.log10(np.maximum(dist, 1e-30)), far, p3)
+            10 * np.log10(np.maximum(dist, 1e-30)), far, p3, e9)
 
 
 def clipped_amplitude_db(amp_db, level: float = 1.0, spec: PilotSpec = AFAR_PILOT):
     """For pilot amplitudes ``amp_db`` (20 log10 a) before the clipper: the amplitude after it (dB), the
     distortion as white-equivalent noise (dBFS per sample), the far lags' mean relative to the peak and the
-    change (dB) of the three-lag sum relative to the peak."""
-    a_db, g_db, d_db, far, p3 = _clip_table(spec, level)
+    change (dB) of the three-lag sum and of the energy within +-2 chips, relative to the peak."""
+    a_db, g_db, d_db, far, p3, e9 = _clip_table(spec, level)
     amp_db = np.asarray(amp_db, float)
     lo = amp_db < a_db[0]
     hi = amp_db > a_db[-1]  # hard limiting: the output no longer grows
@@ -129,7 +138,8 @@ def clipped_amplitude_db(amp_db, level: float = 1.0, spec: PilotSpec = AFAR_PILO
     dist = np.where(lo, -300.0, np.interp(amp_db, a_db, d_db))
     f = np.where(lo, far[0], np.interp(amp_db, a_db, far))
     q = np.where(lo, 0.0, np.interp(amp_db, a_db, p3))
-    return out, dist, f, q
+    w = np.where(lo, 0.0, np.interp(amp_db, a_db, e9))
+    return out, dist, f, q, w
 
 
 def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, power_offset_db: float = 0.0,
@@ -149,15 +159,25 @@ def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, po
     sps_db = 10 * np.log10(spec.samples_per_chip)
     # the noise (thermal + interference) per complex sample, dBFS
     nz_db = np.full(n, float(noise_dbfs))
+    inr_lin = np.zeros(n)
     if inr_db is not None:
-        inr = np.broadcast_to(np.asarray(inr_db, float), (n,))
-        nz_db = nz_db + 10 * np.log10(1.0 + 10 ** (np.nan_to_num(inr, nan=-300.0) / 10))
+        inr_lin = 10 ** (np.nan_to_num(np.broadcast_to(np.asarray(inr_db, float), (n,)), nan=-300.0) / 10)
+        nz_db = nz_db + 10 * np.log10(1.0 + inr_lin)
     # amplitude of the pilot (rx = a * period): a^2 * sample_power = thermal noise power * Ec/N0 / sps
     amp_db = noise_dbfs + ecn0_db - sps_db - 10 * np.log10(k["sample_power"])  # 20 log10(a)
     if clip > 0:
-        amp_eff_db, dist_db, far_ratio, p3_db = clipped_amplitude_db(amp_db, clip, spec)
+        amp_eff_db, dist_db, far_ratio, p3_db, e9_db = clipped_amplitude_db(amp_db, clip, spec)
     else:
-        amp_eff_db, dist_db, far_ratio, p3_db = amp_db, np.full(n, -300.0), np.full(n, abs(k["far"])), np.zeros(n)
+        amp_eff_db, dist_db, far_ratio, p3_db, e9_db = (amp_db, np.full(n, -300.0), np.full(n, abs(k["far"])),
+                                                        np.zeros(n), np.zeros(n))
+    if clip > 0 and inr_lin.any():
+        # strong interference drives the clipper: a weak pilot in it is scaled by the limiter's linear gain on
+        # Gaussian input (Bussgang: P(|x| < clip) per I/Q), as is the noise, so the SNR holds but the power drops
+        from scipy.special import erf
+        p_ni = 10 ** (noise_dbfs / 10) * (1.0 + inr_lin * k["band_share"])
+        g_b = 20 * np.log10(np.maximum(erf(clip / np.sqrt(p_ni)), 1e-6))
+        amp_eff_db = amp_eff_db + g_b
+        nz_db = nz_db + g_b
     rss_true = amp_eff_db + 10 * np.log10(k["sample_power"])      # the pilot's power after the clipper, dBFS
     # clipping distortion: the sounder's noise estimate sees it, the lags' random part is the noise alone
     nz_th = nz_db
@@ -178,7 +198,10 @@ def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, po
          * np.sqrt(f_th)[:, None])
     lags = sr[:, None] * ph[:, None] * shape[None, :] + w
     c1, c2, c3 = lags[:, 2], lags[:, 4], lags[:, 6]
-    far = -far_ratio * sr * ph + cn(1.0 / s["far_lags"])  # the m-sequence's -1 sidelobe (distorted by clipping)
+    # the m-sequence's -1 sidelobe (distorted by clipping) plus the lags' noise; the clipping distortion's own
+    # far mean changes from period to period (the carrier's phase path differs): as clip_far_noise of its power
+    far_var = (f_th + s["clip_far_noise"] * (1.0 - f_th)) / s["far_lags"]
+    far = -far_ratio * sr * ph + np.sqrt(far_var / 2) * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
     noise_hat = rng.chisquare(2 * s["noise_lags"], n) / (2 * s["noise_lags"])
     detected = np.abs(c2) ** 2 / noise_hat >= 10 ** (s["detect_threshold_db"] / 10)
     # the strongest of the other chip-spaced lags (noise only): max of M exponentials
@@ -194,7 +217,7 @@ def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, po
     unit_db = nz_db + 10 * np.log10(nch) - sps_db
     power = 20 * np.log10(peak3) + unit_db + s["power_scale_db"] + power_offset_db - rx_gain_db
     # pilot energy within +-2 chips less the noise there, over the lag noise (pn_sounder's Ec/N0)
-    p_hat = (np.sum(np.abs(lags) ** 2, axis=1) - shape.size * noise_hat) / k["kappa"]
+    p_hat = (np.sum(np.abs(lags) ** 2, axis=1) * 10 ** (e9_db / 10) - shape.size * noise_hat) / k["kappa"]
     good = detected & (p_hat > 0)
     with np.errstate(invalid="ignore", divide="ignore"):
         snr = np.where(good, 10 * np.log10(np.maximum(p_hat, 1e-30) / noise_hat) - 10 * np.log10(nch), np.nan)
