@@ -227,3 +227,58 @@ def test_signing_key_required_when_set():
             st = command(b2, rec2, {"action": "land"}, wall(5))
             assert st["result"] == "timeout"
         assert v.stats()["signing_rejected"] > 0 and v.state().mode == "GUIDED"
+
+
+def _offline_flight(seed):
+    """The same inputs at the same physics steps, no socket, no thread: the trajectory must repeat exactly."""
+    v = VehicleSim("tcp:127.0.0.1:0", seed=seed)
+    mav = __import__("afar_blocks.core.mavlink_transport", fromlist=["x"]).new_mavlink(255, 190)
+    script = {1: mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0),
+              2: mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),
+              3: mav.command_long_encode(1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, math.nan, 0, 0, 25),
+              800: mav.set_position_target_global_int_encode(0, 1, 1, 6, 0x9F8, 357276000, -786966000, 30.0,
+                                                             0, 0, 0, 0, 0, 0, 1.0, 0)}
+    out = []
+    for k in range(1, 2500):
+        if k in script:
+            v.handle_message(script[k])
+        s = v.step()
+        out.append((s.east_m, s.north_m, s.alt_m, s.heading_deg, s.roll_deg, s.pitch_deg, s.battery_pct,
+                    v._ge, v._gn))
+    return out, s
+
+
+def test_physics_are_deterministic_and_the_battery_drains():
+    a, sa = _offline_flight(4)
+    b, _ = _offline_flight(4)
+    c, _ = _offline_flight(5)
+    assert a == b  # bit for bit
+    assert [x[:7] for x in a] == [x[:7] for x in c]  # the seed changes only the GPS/EKF error
+    assert [x[7:] for x in a] != [x[7:] for x in c]
+    assert sa.mode == "GUIDED" and sa.armed and abs(sa.alt_m - 30.0) < 0.05 and abs(sa.heading_deg - 57.3) < 0.1
+    assert a[-1][6] < a[0][6] < 100.0  # the battery drains, faster in flight
+    assert (a[0][6] - a[-1][6]) / (len(a) / P.physics_hz) > 0.01  # %/s
+
+
+def test_mission_clock_from_the_vehicle():
+    """clock="vehicle": mission time is the autopilot's own time since boot, at the autopilot's rate (here 10x);
+    SYSTEM_TIME gives its Unix time."""
+    K10 = 10.0
+    v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K10), unix_epoch=1.7e9).start()
+    rec = Recorder()
+    b = AutopilotBridge(v.address, clock="vehicle", on_status=rec.on_status, on_telemetry=rec.on_telemetry).start()
+    try:
+        assert wait_until(lambda: b.link_up and b.vehicle_time()["rate"] is not None, 5)
+        time.sleep(1.5)  # the rate is estimated over a second of wall time
+        vt = b.vehicle_time()
+        assert vt["rate"] == pytest.approx(K10, rel=0.05)
+        # boot time agrees with the vehicle's within the telemetry period plus 50 ms of wall latency at 10x
+        assert abs(b.clock.now() - v.t_boot) < 0.1 + K10 * 0.05
+        assert vt["unix_s"] == pytest.approx(1.7e9 + vt["boot_s"], abs=1.0 + K10 * 0.05)
+        tel = rec.last_telemetry()
+        assert abs(tel["t"] - tel["t_vehicle"]) < K10 * 0.05
+        st = command(b, rec, {"action": "guided"}, 5)
+        assert st["ok"]
+    finally:
+        b.stop()
+        v.stop()

@@ -107,9 +107,13 @@ def main(argv=None) -> int:
     t_wall = time.monotonic()
     next_report = t_wall + args.report_every if args.report_every > 0 else None
     while not done.is_set():
-        done.wait(0.1)
-        if args.duration > 0 and sim.t_boot >= args.duration:
-            break
+        wait = 0.1
+        if args.duration > 0:
+            left = args.duration - sim.t_boot
+            if left <= 0:
+                break
+            wait = min(wait, max(0.0005, left / args.speedup))
+        done.wait(wait)
         if next_report is not None and time.monotonic() >= next_report:
             next_report += args.report_every
             s = sim.state()

@@ -325,6 +325,24 @@ class VehicleSim:
         return VehicleState(t, t - self._clock_t0, self.home[0] + n / self._m_lat, self.home[1] + e / self._m_lon,
                             u, self.home[2] + u, e, n, vn, ve, vd, hdg, roll, pitch, *st)
 
+    def step(self, n: int = 1) -> VehicleState:
+        """Advance the physics ``n`` fixed steps without the thread or the clock (offline use: deterministic
+        runs, Monte Carlo without sockets). Not allowed while the vehicle runs on its clock."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("step() is for a vehicle that is not started")
+        with self._lock:
+            for _ in range(int(n)):
+                self._step(self.dt)
+                self._emit_streams()
+            return self._state_locked()
+
+    def handle_message(self, msg, src=(255, 190)) -> None:
+        """Process one MAVLink message object as if it had arrived from ``src`` (system, component); answers
+        go to the socket if the vehicle has one. Pairs with :meth:`step` for offline runs."""
+        msg._header = M.MAVLink_header(msg.id, 0, 0, 0, 0, int(src[0]), int(src[1]))
+        with self._lock:
+            self._handle(msg)
+
     @property
     def t_boot(self) -> float:
         return self._tb
@@ -672,9 +690,12 @@ class VehicleSim:
         self._cpu_t0 = time.thread_time()
         dt = self.dt
         sp = getattr(self.clock, "speedup", 1.0)
+        last_now, last_move = None, time.monotonic()
         while not self._stop.is_set():
             try:
                 now = self.clock.now()
+                if now != last_now:
+                    last_now, last_move = now, time.monotonic()
                 n = 0
                 while self._t_clock + dt <= now + 1e-12 and n < 500 and not self._stop.is_set():
                     with self._lock:
@@ -690,7 +711,9 @@ class VehicleSim:
                 elif math.isfinite(sp) and sp > 0:
                     wait = min(0.05, max(0.0, (self._t_clock + dt - self.clock.now()) / sp))
                 else:
-                    wait = 0.001
+                    # a clock without a wall rate (SimClock): look often while its driver moves it, rarely
+                    # when it stands still
+                    wait = 0.0002 if time.monotonic() - last_move < 0.05 else 0.005
                 self._poll(wait)
             except Exception as exc:  # keep the vehicle alive, count the fault
                 self.counters["internal_errors"] += 1
