@@ -155,7 +155,10 @@ class IqTwin:
                 e, n = self.frame.to_en(g("lat"), g("lon"))
                 rows.append((float(e), float(n), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
                              g("ve_mps"), g("vn_mps"), -g("vd_mps")))
-            if all(r is not None for r in rows):
+            if any(r is not None for r in rows):
+                # times the truth does not cover yet (its physics a step behind the clock): hold the nearest
+                ok = [i for i, r in enumerate(rows) if r is not None]
+                rows = [rows[min(ok, key=lambda j: abs(j - i))] if r is None else r for i, r in enumerate(rows)]
                 a = np.array(rows, float)
                 a[:, 3] = np.degrees(np.unwrap(np.radians(a[:, 3])))
                 return tuple(a.T)

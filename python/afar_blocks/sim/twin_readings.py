@@ -13,8 +13,9 @@ the noise on one chip-spaced lag has unit variance and N = 4095 chips (peak SNR 
 - the strongest of the other lags (noise only, M_eff independent candidates over the oversampled search):
   ``|U|^2 = ln(M_eff) + Gumbel``; the sounder locks on whichever is larger, so a weak pilot is lost to the
   noise (quality ~44 +- 6 dB, power the noise floor) exactly as the real receiver does;
-- the complex mean of the 1000 far lags: the pilot's far sidelobe ``f * sqrt(rho)`` plus CN(0, 1/1000)
-  (and, when locked on noise, the true peak itself with probability 1000/4095).
+- the complex mean of the 1000 far lags: the pilot's far sidelobe ``f * sqrt(rho)`` plus CN(0, 0.76/1000)
+  (the lags' noise is correlated -1/N through the m-sequence) (and, when locked on noise, the true peak itself
+  with probability 1000/4095).
 
 power_db, quality_db follow AERPAW's definitions from these; snr_db and rss_dbfs from the peak energy over
 the far-lag noise energy; cfo_hz and delay_samples are the channel's true values plus estimation noise of the
@@ -200,7 +201,9 @@ def sounder_readings(ecn0_db, noise_dbfs: float, rng: np.random.Generator, *, po
     c1, c2, c3 = lags[:, 2], lags[:, 4], lags[:, 6]
     # the m-sequence's -1 sidelobe (distorted by clipping) plus the lags' noise; the clipping distortion's own
     # far mean changes from period to period (the carrier's phase path differs): as clip_far_noise of its power
-    far_var = (f_th + s["clip_far_noise"] * (1.0 - f_th)) / s["far_lags"]
+    # (the m-sequence makes the lags' noise correlated -1/N with each other: the mean of M lags has variance
+    # (1 - (M - 1) / N) / M, a quarter below 1/M for M = 1000)
+    far_var = (f_th + s["clip_far_noise"] * (1.0 - f_th)) / s["far_lags"] * (1.0 - (s["far_lags"] - 1) / nch)
     far = -far_ratio * sr * ph + np.sqrt(far_var / 2) * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
     noise_hat = rng.chisquare(2 * s["noise_lags"], n) / (2 * s["noise_lags"])
     detected = np.abs(c2) ** 2 / noise_hat >= 10 ** (s["detect_threshold_db"] / 10)
@@ -261,7 +264,7 @@ class Interference:
         self.bursts.append((float(start_s), float(start_s) + float(duration_s), float(inr_db)))
 
     def _extend(self, t_max: float) -> None:
-        if self.duty <= 0:
+        if self.duty <= 0 or (self._ends.size and self._ends[-1] > t_max):
             return
         quiet = self.mean_s * (1 - self.duty) / max(self.duty, 1e-9)
         st, en = list(self._starts), list(self._ends)
