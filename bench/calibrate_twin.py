@@ -10,7 +10,7 @@ is AERPAW's own twin, not reality):
 1. the noise floor of each flight: the power_db of readings that are noise only (quality < 48), located by
    the lower tail of their distribution against the sounder model's noise-only distribution;
 2. the mean link in Ec/N0 (dB): per-flight budget at 1 m, a pooled path-loss exponent, the pooled antenna
-   pattern weight and null floor, on the 3-D distance, elevation and attitude of every reading, by a
+   pattern's null depth and sharpness, on the 3-D distance, elevation and attitude of every reading, by a
    censored (Tobit) likelihood: clean readings (quality >= 66) are measurements, noise-only readings
    (quality < 55 at the noise floor) say "weaker than Ec/N0 = -12 dB", saturated readings say "stronger
    than the plateau"; readings in between, or with a poor quality but a strong power (the receiver's quality
@@ -98,16 +98,9 @@ def design(f, ch: chmod.AfarChannel):
 
 
 def pattern_parts(f, d, ch):
-    """The two dipole patterns (dB) for this flight's readings, unweighted and unfloored."""
-    de = d["e"] - ch.rover[0]
-    dn = d["n"] - ch.rover[1]
-    dz = d["alt"] - ch.rover_h
-    el_r = np.arctan2(dz, np.hypot(de, dn))
-    # the drone's: reuse the channel's body-frame geometry with weight 2 and no floor
-    ch.params["pattern"] = {"weight": 2.0, "null_floor_db": -60.0}
-    both = ch.pattern_db(d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
-    dr = chmod.dipole_db(el_r)
-    return np.maximum(dr, -60.0), both - np.maximum(dr, -60.0)
+    """|sin| of the two elevations (rover side, drone side in its body frame) of this flight's readings."""
+    el_r, el_d = ch.elevations(d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
+    return np.abs(np.sin(el_r)), np.abs(np.sin(el_d))
 
 
 def consistent(f, P):
@@ -121,7 +114,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
     """Censored likelihood of a two-state mixture over the flights: at each reading the link is either clear
     (Gaussian spread ``std`` around the mean) or blocked (``block_db`` further down, spread ``block_std``),
     blocked with a probability that falls with the elevation angle (logistic in degrees: the air-to-ground
-    line-of-sight model). Shared: exponent, pattern weight and null floor, the mixture; per flight: the link.
+    line-of-sight model). Shared: exponent, the pattern's null depth and sharpness, the mixture; per flight: the link.
     Clean readings are measurements, noise-floor readings "weaker than Ec/N0 = -12 dB", saturated readings
     "stronger than the plateau"."""
     from scipy.optimize import minimize
@@ -141,7 +134,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
                     "ysat": psat - SAT_MARGIN - f["nf"] - f["c0"], "logd": d["logd"], "g": d["ground"],
                     "pr": d["pr"], "pd": d["pd"], "el": d["el_deg"]})
     K = len(flights)
-    names = ["exponent", "weight", "null_floor_db", "log_std", "block_db", "log_block_std", "block_c0", "block_c1"]
+    names = ["exponent", "depth_db", "sharpness", "log_std", "block_db", "log_block_std", "block_c0", "block_c1"]
 
     def unpack(x):
         v = dict(zip(names, x[:8]))
@@ -149,7 +142,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
         return v
 
     def mean(o, v):
-        pat = 0.5 * v["weight"] * (np.maximum(o["pr"], v["null_floor_db"]) + np.maximum(o["pd"], v["null_floor_db"]))
+        pat = -0.5 * v["depth_db"] * (o["pr"] ** v["sharpness"] + o["pd"] ** v["sharpness"])
         return v["link"][o["k"]] - 10 * v["exponent"] * o["logd"] + pat + o["g"]
 
     def nll(x):
@@ -172,8 +165,8 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
                                      lp2[c] + log_ndtr((mu[c] - A - o["ysat"]) / s2)], axis=0))
         return tot
 
-    x0 = np.r_[2.5, 1.0, -15.0, np.log(6.0), 20.0, np.log(8.0), -1.5, -0.5, np.full(K, 110.0)]
-    bounds = ([(1.5, 6.0), (0.0, 3.0), (-40.0, -3.0), (np.log(1), np.log(30)), (5.0, 50.0), (np.log(1), np.log(30)),
+    x0 = np.r_[2.5, 12.0, 4.0, np.log(6.0), 20.0, np.log(8.0), -1.5, -0.5, np.full(K, 110.0)]
+    bounds = ([(1.5, 6.0), (0.0, 40.0), (0.5, 40.0), (np.log(1), np.log(30)), (5.0, 50.0), (np.log(1), np.log(30)),
                (-8.0, 4.0), (-5.0, 5.0)] + [(40, 200)] * K)
     if fixed:
         for i, v in fixed.items():
@@ -181,11 +174,16 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
             x0[i] = v
     res = minimize(nll, x0, method="L-BFGS-B", bounds=bounds)
     v = unpack(res.x)
-    return {"exponent": float(v["exponent"]), "weight": float(v["weight"]), "null_floor_db": float(v["null_floor_db"]),
+    return {"exponent": float(v["exponent"]), "depth_db": float(v["depth_db"]), "sharpness": float(v["sharpness"]),
             "std_db": float(np.exp(v["log_std"])), "block_db": float(v["block_db"]),
             "block_std_db": float(np.exp(v["log_block_std"])), "block_c0": float(v["block_c0"]),
             "block_c1": float(v["block_c1"]), "link_db": [float(u) for u in v["link"]], "nll": float(res.fun),
             "converged": bool(res.success)}, None
+
+
+def pattern_at(fit, el_deg):
+    """Both antennas' pattern (dB) at an elevation, drone level."""
+    return -fit["depth_db"] * abs(np.sin(np.radians(el_deg))) ** fit["sharpness"]
 
 
 def p_block(fit, el_deg):
@@ -194,7 +192,7 @@ def p_block(fit, el_deg):
 
 
 def mean_for(f, d, fit, k):
-    pat = 0.5 * fit["weight"] * (np.maximum(d["pr"], fit["null_floor_db"]) + np.maximum(d["pd"], fit["null_floor_db"]))
+    pat = -0.5 * fit["depth_db"] * (d["pr"] ** fit["sharpness"] + d["pd"] ** fit["sharpness"])
     return fit["link_db"][k] - 10 * fit["exponent"] * d["logd"] + pat + d["ground"]
 
 
@@ -310,7 +308,7 @@ def main(argv=None):
     ap.add_argument("--out", default=str(REPO / "out" / "calibration"))
     ap.add_argument("--json", default=str(chmod.PARAMS_PATH), help="where to write the fitted parameters")
     ap.add_argument("--no-write", action="store_true", help="do not write the JSON")
-    ap.add_argument("--seeds", type=int, default=4, help="twin runs per flight for the comparison")
+    ap.add_argument("--seeds", type=int, default=10, help="twin runs per flight for the comparison")
     args = ap.parse_args(argv)
     t_start = time.time()
     data_dir = Path(args.data) if args.data else paths.testbed_dir()
@@ -344,7 +342,7 @@ def main(argv=None):
 
     # ---- 2. mean link and the clear/blocked mixture, pooled; per flight the exponent, spread and link
     pooled, _ = tobit_fit(testbed, dt)
-    fixed = {1: pooled["weight"], 2: pooled["null_floor_db"], 4: pooled["block_db"],
+    fixed = {1: pooled["depth_db"], 2: pooled["sharpness"], 4: pooled["block_db"],
              5: np.log(pooled["block_std_db"]), 6: pooled["block_c0"], 7: pooled["block_c1"]}
     per = [tobit_fit([f], [d], fixed=fixed)[0] for f, d in zip(testbed, dt)]
     emu = [tobit_fit([f], [d], fixed=fixed)[0] for f, d in zip(emulator, de_)]
@@ -434,9 +432,17 @@ def main(argv=None):
 
     params = chmod.load_params()
     params.pop("fit", None)
-    params["path_loss"] = {"exponent": round(pooled["exponent"], 3), "link_db_mean": round(float(links.mean()), 2),
-                           "link_db_std": round(float(links.std(ddof=1)), 2)}
-    params["pattern"] = {"weight": round(pooled["weight"], 3), "null_floor_db": round(pooled["null_floor_db"], 2)}
+    # per flight the exponent differs (and the link at 1 m with it): draw the exponent per flight and the
+    # Ec/N0 at 100 m, where the flights' links agree best
+    exps = np.array([fk["exponent"] for fk in per])
+    link100 = np.array([fk["link_db"][0] - 20.0 * fk["exponent"] for fk in per])
+    params["path_loss"] = {"exponent": round(pooled["exponent"], 3), "exponent_std": round(float(exps.std(ddof=1)), 3),
+                           "exponent_min": 2.0, "exponent_max": 5.0, "ref_m": 100.0,
+                           "link_ref_db_mean": round(float(np.mean(links - 20.0 * pooled["exponent"])), 2),
+                           "link_ref_db_std": round(float(link100.std(ddof=1)), 2),
+                           "link_db_mean": round(float(links.mean()), 2), "link_db_std": round(float(links.std(ddof=1)), 2)}
+    params["pattern"] = {"shape": "power", "depth_db": round(pooled["depth_db"], 2),
+                         "sharpness": round(pooled["sharpness"], 2)}
     params["shadowing"].update({"std_db": round(clear_std, 2), "corr_m": round(vpool["corr_m"], 1),
                                 "block_db": round(pooled["block_db"], 2), "block_std_db": round(pooled["block_std_db"], 2),
                                 "block_c0": round(pooled["block_c0"], 3), "block_c1": round(pooled["block_c1"], 3)})
@@ -464,7 +470,7 @@ def main(argv=None):
         sh = []
         for k, (f, d) in enumerate(zip(testbed, dt)):
             ch = chmod.AfarChannel(f["rover"], trial, seed=700 + k, link_db=pooled["link_db"][k],
-                                   power_offset_db=offsets[k])
+                                   exponent=pooled["exponent"], power_offset_db=offsets[k])
             r = ReadingTwin(ch).readings(f["t"][d["mask"]], d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
             sh.append(np.mean((r["quality_db"] < Q_NOISE) & (r["power_db"] >= f["nf"] + 6.0)))
         iscore.append((abs(float(np.mean(sh)) - real_flick), mu_i, float(np.mean(sh))))
@@ -480,9 +486,9 @@ def main(argv=None):
         trial["shadowing"]["block_corr_m"] = Lb
         pers = []
         for k, (f, d) in enumerate(zip(testbed, dt)):
-            for s_ in range(4):
+            for s_ in range(8):
                 ch = chmod.AfarChannel(f["rover"], trial, seed=500 + 10 * k + s_, link_db=pooled["link_db"][k],
-                                       power_offset_db=offsets[k])
+                                       exponent=pooled["exponent"], power_offset_db=offsets[k])
                 r = ReadingTwin(ch).readings(f["t"][d["mask"]], d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
                 pers.append(lost_persistence(f["t"][d["mask"]], d["e"], d["n"], r["quality_db"] < Q_LOST))
         tp = np.nanmean(pers, axis=0)
@@ -490,16 +496,15 @@ def main(argv=None):
         scores.append(float(np.nansum((tp[:4] - real_pers[:4]) ** 2)))
     block_corr = cand[int(np.argmin(scores))]
     params["shadowing"]["block_corr_m"] = block_corr
-    # ---- 8. the clear-state correlation distance and std as the twin must have them so that the same
-    # variogram procedure along the same paths gives what the records give (indirect inference: the 1-s
-    # binning and the paths' geometry bias the direct estimate)
-    def twin_vario(trial, seeds=(0, 1)):
+    # ---- 8. check the clear-state correlation distance indirectly: the same variogram procedure on the twin
+    # along the same paths, for a few candidate distances
+    def twin_vario(trial, seeds=(0, 1, 2, 3, 4, 5)):
         acc = [np.zeros(hc.size), np.zeros(hc.size)]
         for k, (f, d) in enumerate(zip(testbed, dt)):
             mu = mean_for(f, d, pooled, k)
             for s_ in seeds:
                 ch = chmod.AfarChannel(f["rover"], trial, seed=900 + 10 * k + s_, link_db=pooled["link_db"][k],
-                                       power_offset_db=offsets[k])
+                                       exponent=pooled["exponent"], power_offset_db=offsets[k])
                 r = ReadingTwin(ch).readings(f["t"][d["mask"]], d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
                 y = r["power_db"] - f["nf"] - f["c0"]
                 clean = (r["quality_db"] >= Q_CLEAN) & (r["power_db"] < f["psat"] - SAT_MARGIN)
@@ -523,14 +528,15 @@ def main(argv=None):
         scale = sill_r / max(sill_t, 1e-6)
         vscore.append((float(np.nansum((g_t[near] * scale - gam_pool[near]) ** 2)), Lc, float(scale)))
     vbest = min(vscore)
-    params["shadowing"]["corr_m"] = vbest[1]  # (the std stays the censored likelihood's: the sills are noisy)
+    # Reported only: the scores do not single out a value (the paths' geometry, not the field, shapes the
+    # binned variogram beyond ~40 m); the twin keeps the direct variogram fit, which compare() re-measures.
     ch_eff = chmod.AfarChannel((0.0, 0.0), params, seed=0)
     eff_std = ch_eff.shadowing_std_db()
     params["shadowing"]["effective_std_db_at_40m_100m"] = round(eff_std, 2)
     params["fit"] = {
         "source": "bench/calibrate_twin.py on " + ", ".join(f["name"] for f in testbed),
-        "pooled": {"exponent": pooled["exponent"], "pattern_weight": pooled["weight"],
-                   "null_floor_db": pooled["null_floor_db"], "clear_std_db_with_fast": pooled["std_db"],
+        "pooled": {"exponent": pooled["exponent"], "pattern_depth_db": pooled["depth_db"],
+                   "pattern_sharpness": pooled["sharpness"], "clear_std_db_with_fast": pooled["std_db"],
                    "block_db": pooled["block_db"], "block_std_db": pooled["block_std_db"],
                    "block_probability_at_deg": {str(a): float(p_block(pooled, a)) for a in (5, 10, 20, 30, 45, 60)},
                    "link_db": pooled["link_db"], "variogram": vpool, "fast_moving_std_db": fast_move,
@@ -560,19 +566,23 @@ def main(argv=None):
           "noise-like quality at a strong power; both artefacts are left out of the fit)")
     print(f"{'pooled (4 testbed)':24s} {pooled['exponent']:5.2f} {links.mean():6.1f} {tobit_pool:5.1f} {vpool['std_db']:5.1f} "
           f"{vpool['corr_m']:5.1f} {fast_hover:5.2f} {fast_move:5.2f} {'':5s} {'':6s} {plateau:5.1f}")
-    print(f"\npattern weight {pooled['weight']:.2f} (1: a dipole's null at both ends shared), null floor "
-          f"{pooled['null_floor_db']:.1f} dB; clear-LoS shadowing {clear_std:.1f} dB over {vpool['corr_m']:.0f} m; "
+    print(f"\npattern: null {pooled['depth_db']:.1f} dB straight up, |sin el|^{pooled['sharpness']:.1f} per end "
+          f"({pattern_at(pooled, 30):.1f} dB at 30 deg, {pattern_at(pooled, 60):.1f} at 60, {pattern_at(pooled, 80):.1f} at 80); clear-LoS shadowing {clear_std:.1f} dB over {vpool['corr_m']:.0f} m; "
           f"blocked: -{pooled['block_db']:.1f} dB (std {pooled['block_std_db']:.1f}), P(blocked) "
           + ", ".join(f"{a} deg {p_block(pooled, a):.2f}" for a in (5, 10, 20, 30, 45)) +
           f"; blockage correlation {block_corr:.0f} m (scores {np.round(scores, 3).tolist()})")
-    print(f"clear-state correlation for the twin (indirect, variogram along the same paths): {vbest[1]:.0f} m, std "
-          f"{params['shadowing']['std_db']:.1f} dB (scores {[round(v[0], 1) for v in vscore]})")
+    print(f"clear-state correlation: {params['shadowing']['corr_m']:.0f} m from the records' variogram (indirect check, "
+          f"the twin's variogram along the same paths vs the records' for 10..40 m: scores "
+          f"{[round(v[0], 1) for v in vscore]})")
     print(f"effective shadowing std at 40 m altitude, 100 m out: {eff_std:.1f} dB; fast fading moving "
           f"{fast_move:.2f} dB, hover {fast_hover:.2f} dB (tau {tau:.2f} s), corr {corr_fast:.3f} m")
     itf = params["receiver"]["interference"]
     print(f"interference episodes: {100 * itf['duty']:.0f} % of the time, mean {itf['mean_s']:.1f} s, INR "
           f"{itf['inr_db_mean']:.0f} +- {itf['inr_db_std']:.0f} dB (noise-like quality at strong power: real "
           f"{real_flick:.3f}, twin {best[2]:.3f} of the readings)")
+    print(f"per-flight exponent {exps.mean():.2f} +- {exps.std(ddof=1):.2f} (drawn per flight around the pooled "
+          f"{pooled['exponent']:.2f}); Ec/N0 at 100 m {params['path_loss']['link_ref_db_mean']:.1f} +- "
+          f"{params['path_loss']['link_ref_db_std']:.1f} dB")
     print(f"heading harmonics (dB) {np.round(harmonics, 2).tolist()}; noise {noise_dbfs:.1f} dBFS; power offset "
           f"{offsets.mean():.1f} +- {offsets.std(ddof=1):.1f} dB; link {links.mean():.1f} +- {links.std(ddof=1):.1f} dB")
 
@@ -618,7 +628,7 @@ def compare(testbed, datas, params, pooled, out, seeds, gam_pool, cnt_pool, hc, 
         tw_P, tw_Q = [], []
         for s in range(seeds):
             ch = chmod.AfarChannel(f["rover"], params, seed=1000 * k + s, link_db=pooled["link_db"][k],
-                                   power_offset_db=fitp["power_offset_db"][k])
+                                   exponent=pooled["exponent"], power_offset_db=fitp["power_offset_db"][k])
             r = ReadingTwin(ch).readings(f["t"][m], d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
             tw_P.append(r["power_db"])
             tw_Q.append(r["quality_db"])
@@ -696,10 +706,13 @@ def compare(testbed, datas, params, pooled, out, seeds, gam_pool, cnt_pool, hc, 
     ax4[0].legend(fontsize=6, ncol=2)
     elv = np.linspace(0, 90, 181)
     pat = params["pattern"]
-    ax4[1].plot(elv, pat["weight"] * np.maximum(chmod.dipole_db(np.radians(elv)), pat["null_floor_db"]))
+    ax4[1].plot(elv, -pat["depth_db"] * np.abs(np.sin(np.radians(elv))) ** pat["sharpness"], label="fitted")
+    ax4[1].plot(elv, 2 * chmod.dipole_db(np.radians(elv)), ":", label="two half-wave dipoles")
+    ax4[1].set_ylim(-30, 1)
+    ax4[1].legend()
     ax4[1].set_xlabel("elevation (deg)")
     ax4[1].set_ylabel("both antennas' pattern (dB)")
-    ax4[1].set_title(f"fitted pattern: weight {pat['weight']:.2f}, floor {pat['null_floor_db']:.1f} dB per end")
+    ax4[1].set_title(f"fitted pattern: -{pat['depth_db']:.1f} dB |sin el|^{pat['sharpness']:.1f}")
     ax4[1].grid(alpha=0.3)
     for fig, name in ((fig1, "power_vs_distance"), (fig2, "pilot_lost_vs_distance"), (fig4, "null_overhead")):
         fig.tight_layout()

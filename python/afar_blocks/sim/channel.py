@@ -5,9 +5,9 @@ at once (numpy arrays, ENU metres of ``AFAR_FIELD.frame``):
 
 - log-distance path loss on the 3-D distance: ``link_db - 10 * exponent * log10(d)``, where ``link_db`` is the
   Ec/N0 (dB, pilot power over the noise in the 125 kHz chip bandwidth) at 1 m: the per-flight link budget;
-- the elevation pattern of the two vertical antennas (a half-wave-dipole shape, null straight up, scaled by
-  ``pattern.weight`` and floored at ``pattern.null_floor_db``); the drone's side is taken in its body frame, so
-  that its yaw, pitch and roll tilt the null;
+- the elevation pattern of the two vertical antennas: a null straight up, ``-depth_db * |sin el|^sharpness``
+  per end (fitted: flat to ~45 deg, then the null), the mean of the rover's and the drone's; the drone's side
+  is taken in its body frame, so that its yaw, pitch and roll tilt the null;
 - a two-ray ground reflection (Fresnel coefficient of a vertical-polarised wave on soil, reduced by roughness);
 - correlated shadowing with blockage (the air-to-ground line-of-sight model): where the line of sight is
   clear, ``std_db`` times a Gaussian random field over the drone's horizontal position with exponential
@@ -48,7 +48,7 @@ DEFAULTS = {
     "chip_rate": 125e3,
     "rover_height_m": 1.5,
     "path_loss": {"exponent": 2.5, "link_db_mean": 120.0, "link_db_std": 6.0},
-    "pattern": {"weight": 1.0, "null_floor_db": -20.0},
+    "pattern": {"shape": "power", "depth_db": 15.0, "sharpness": 4.0},
     "ground": {"eps_r": 15.0, "roughness_m": 0.05, "enabled": True},
     "shadowing": {"std_db": 5.0, "corr_m": 30.0, "block_db": 25.0, "block_std_db": 10.0, "block_c0": -2.5,
                   "block_c1": -1.0, "block_corr_m": 15.0, "grid_m": 2.5, "grid_n": 512},
@@ -162,6 +162,7 @@ class FlightDraw:
     """What is drawn once per flight: the link budget, the power offset, the oscillator error."""
 
     link_db: float
+    exponent: float
     power_offset_db: float
     ppm: float
     cfo_hz: float
@@ -174,12 +175,14 @@ class AfarChannel:
 
     ``rover``: (east, north) metres in ``frame`` (or use :meth:`from_latlon`); ``params``: a dict from
     :func:`load_params` (default: the calibrated JSON), or a path; ``overrides``: nested dict merged on top;
-    ``seed``: int or Generator. Per-flight values (``link_db``, ``power_offset_db``, ``ppm``) are drawn from
-    the fitted spread unless given. Every method takes arrays (ENU metres, degrees for angles)."""
+    ``seed``: int or Generator. Per-flight values are drawn from the fitted spread unless given: ``exponent``
+    (path-loss exponent; the flights differ: 2.8..4.9), ``link_db`` (Ec/N0 at 1 m; drawn as the Ec/N0 at
+    ``path_loss.ref_m`` = 100 m, which varies less between flights, plus the exponent's slope),
+    ``power_offset_db``, ``ppm``. Every method takes arrays (ENU metres, degrees for angles)."""
 
     def __init__(self, rover=(0.0, 0.0), params=None, *, overrides: dict | None = None, seed=0,
                  frame=None, link_db: float | None = None, power_offset_db: float | None = None,
-                 ppm: float | None = None):
+                 ppm: float | None = None, exponent: float | None = None):
         if params is None or isinstance(params, (str, Path)):
             params = load_params(params, overrides)
         else:
@@ -199,13 +202,24 @@ class AfarChannel:
         # Draw in a fixed order so that a given seed always gives the same flight.
         u_link, u_off, u_ppm, u_d0, u_ph = rng.standard_normal(), rng.standard_normal(), rng.uniform(-1, 1), \
             rng.uniform(), rng.uniform()
+        u_exp = rng.standard_normal()
+        if exponent is None:
+            exponent = pl["exponent"]
+            if link_db is None and pl.get("exponent_std", 0.0) > 0:
+                exponent = float(np.clip(pl["exponent"] + pl["exponent_std"] * u_exp, pl.get("exponent_min", 2.0),
+                                         pl.get("exponent_max", 5.0)))
         if link_db is None:
-            link_db = pl["link_db_mean"] + pl["link_db_std"] * u_link
+            if "link_ref_db_mean" in pl:
+                ref = float(pl.get("ref_m", 100.0))
+                link_db = pl["link_ref_db_mean"] + pl["link_ref_db_std"] * u_link + 10 * exponent * np.log10(ref)
+            else:
+                link_db = pl["link_db_mean"] + pl["link_db_std"] * u_link
         if power_offset_db is None:
             power_offset_db = rx["power_offset_db_mean"] + rx["power_offset_db_std"] * u_off
         if ppm is None:
             ppm = rx["ppm_max"] * u_ppm
-        self.draw = FlightDraw(link_db=float(link_db), power_offset_db=float(power_offset_db), ppm=float(ppm),
+        self.draw = FlightDraw(link_db=float(link_db), exponent=float(exponent),
+                               power_offset_db=float(power_offset_db), ppm=float(ppm),
                                cfo_hz=float(ppm) * 1e-6 * self.carrier_hz,
                                delay0_samples=float(u_d0) * 65520.0, phase0=2 * np.pi * float(u_ph))
         sh = params["shadowing"]
@@ -233,23 +247,18 @@ class AfarChannel:
         return hd, d3, el
 
     def path_loss_db(self, d3):
-        return -10.0 * self.params["path_loss"]["exponent"] * np.log10(np.maximum(d3, 1.0))
+        return -10.0 * self.draw.exponent * np.log10(np.maximum(d3, 1.0))
 
-    def pattern_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
-        """Both antennas' elevation patterns: the rover's in the earth frame, the drone's in its body frame
-        (pitch and roll tilt it), each weight/2 times a dipole's, floored at null_floor_db."""
-        pp = self.params["pattern"]
-        w = float(pp["weight"])
-        floor = float(pp["null_floor_db"])
+    def elevations(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """(rover side, drone side) elevation angles (rad): the drone above the rover's horizon, and the rover
+        below the drone's body horizon (its yaw, pitch and roll tilt it)."""
         de = np.asarray(e, float) - self.rover[0]
         dn = np.asarray(n, float) - self.rover[1]
         dz = np.asarray(alt, float) - self.rover_h
         hd = np.hypot(de, dn)
         el_r = np.arctan2(dz, hd)
-        # unit vector from the drone to the rover, ENU
         d = np.maximum(np.sqrt(de * de + dn * dn + dz * dz), 1e-6)
-        ux, uy, uz = -de / d, -dn / d, -dz / d
-        # body down axis in ENU after yaw (from north, clockwise), pitch (nose up) and roll (right wing down)
+        ux, uy, uz = -de / d, -dn / d, -dz / d  # unit vector from the drone to the rover, ENU
         p = np.radians(np.asarray(pitch_deg, float))
         r = np.radians(np.asarray(roll_deg, float))
         y = np.radians(np.asarray(yaw_deg, float))
@@ -261,9 +270,22 @@ class AfarChannel:
         bx = -np.sin(p) * np.cos(r) * fx + np.sin(r) * rx_
         by = -np.sin(p) * np.cos(r) * fy + np.sin(r) * ry_
         cos_up = ux * bx + uy * by + uz * cu   # cosine between body-up and the direction to the rover
-        el_d = np.arcsin(np.clip(-cos_up, -1.0, 1.0))  # elevation of the rover below the body's horizon
-        g = 0.5 * w * (np.maximum(dipole_db(el_r), floor) + np.maximum(dipole_db(el_d), floor))
-        return g
+        el_d = np.arcsin(np.clip(-cos_up, -1.0, 1.0))
+        return el_r, el_d
+
+    def pattern_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """Both antennas' elevation patterns (dB, 0 at the horizon), the mean of the rover's (earth frame) and
+        the drone's (body frame). Shape "power" (fitted): -depth_db * |sin el|^sharpness per end, a null of
+        depth_db straight up that opens at high elevation only; shape "dipole": weight x a half-wave
+        dipole's, floored at null_floor_db."""
+        pp = self.params["pattern"]
+        el_r, el_d = self.elevations(e, n, alt, yaw_deg, pitch_deg, roll_deg)
+        if pp.get("shape", "dipole") == "power":
+            k = float(pp["sharpness"])
+            return -0.5 * float(pp["depth_db"]) * (np.abs(np.sin(el_r)) ** k + np.abs(np.sin(el_d)) ** k)
+        w = float(pp["weight"])
+        floor = float(pp["null_floor_db"])
+        return 0.5 * w * (np.maximum(dipole_db(el_r), floor) + np.maximum(dipole_db(el_d), floor))
 
     def ground_db(self, hd, alt):
         """Two-ray interference (dB, relative to the direct ray alone) for a vertical-polarised wave."""
@@ -376,4 +398,4 @@ class AfarChannel:
         return {"rover_e": self.rover[0], "rover_n": self.rover[1], "link_db": d.link_db,
                 "power_offset_db": d.power_offset_db, "ppm": d.ppm, "cfo_hz": d.cfo_hz,
                 "shadow_std_db": self.shadowing_std_db(), "shadow_corr_m": self.shadowing_corr_m,
-                "exponent": self.params["path_loss"]["exponent"]}
+                "exponent": d.exponent}
