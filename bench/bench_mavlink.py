@@ -51,8 +51,9 @@ def _summary(lat_ms):
     a = np.asarray(lat_ms, float)
     if a.size == 0:
         return {"n": 0}
-    return {"n": int(a.size), "median_ms": round(float(np.median(a)), 3), "p95_ms": round(float(np.percentile(a, 95)), 3),
-            "max_ms": round(float(a.max()), 3), "mean_ms": round(float(a.mean()), 3)}
+    return {"n": int(a.size), "median_ms": round(float(np.median(a)), 3),
+            "p95_ms": round(float(np.percentile(a, 95)), 3), "max_ms": round(float(a.max()), 3),
+            "mean_ms": round(float(a.mean()), 3)}
 
 
 # -- the emulator in its own process, recording when each GLOBAL_POSITION_INT left -----------------------------

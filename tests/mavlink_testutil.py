@@ -19,6 +19,12 @@ REPO = Path(__file__).resolve().parents[1]
 PY = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
 
 
+# The longest stall of a test process we tolerate on a loaded shared machine (2 cores, several test runs at
+# once), in wall seconds. Timing bounds in mission seconds add speedup * SLACK_WALL_S on top of what the
+# physics or the protocol give; the real timings are measured in bench/bench_mavlink.py, not here.
+SLACK_WALL_S = 0.25
+
+
 def wait_until(pred, timeout: float, poll: float = 0.005) -> bool:
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:

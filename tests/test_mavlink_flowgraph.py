@@ -4,12 +4,10 @@ template compiled by grcc and run."""
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pmt
-import pytest
 from gnuradio import blocks, gr
 
 import afar_blocks

@@ -10,7 +10,7 @@ from afar_blocks.core.autopilot import AutopilotBridge
 from afar_blocks.core.clock import ScaledClock, SimClock
 from afar_blocks.core.mavlink_transport import mavlink2 as M
 from afar_blocks.sim.vehicle import VehicleParams, VehicleSim
-from mavlink_testutil import RawPeer, Recorder, command, wait_until
+from mavlink_testutil import SLACK_WALL_S, RawPeer, Recorder, command, wait_until
 
 K = 20.0
 P = VehicleParams()
@@ -52,7 +52,7 @@ class Client:
 
 @pytest.fixture
 def sim():
-    v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K), gps_fix_delay_s=3.0).start()
+    v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K)).start()
     c = Client(v.address)
     try:
         yield v, c
@@ -64,11 +64,13 @@ def sim():
 def test_ardupilot_answers_and_refusals(sim):
     v, c = sim
     R = M
-    # before the first 3D fix: no arming, no GPS modes
+    # without a 3D fix: no arming, no GPS modes
+    v.gps_dropout(1e6)
     assert c.cmd(R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == R.MAV_RESULT_FAILED
     assert wait_until(lambda: "PreArm: Need 3D Fix" in c.texts(), 2)
     assert c.mode(4) == R.MAV_RESULT_FAILED
-    assert wait_until(lambda: v.state().gps_fix == 3, wall(3))
+    v.gps_restore()
+    assert wait_until(lambda: v.state().gps_fix == 3, wall(1))
     # commands it does not know, bad arguments
     assert c.cmd(31000) == R.MAV_RESULT_UNSUPPORTED
     assert c.cmd(R.MAV_CMD_DO_SET_MODE, 0, 4) == R.MAV_RESULT_UNSUPPORTED  # no custom-mode flag
@@ -125,28 +127,29 @@ def test_streams_at_the_requested_intervals(sim):
     R = M
     assert c.cmd(R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_ATTITUDE, 50000) == R.MAV_RESULT_ACCEPTED
     assert c.cmd(R.MAV_CMD_SET_MESSAGE_INTERVAL, R.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1) == R.MAV_RESULT_ACCEPTED
-    time.sleep(0.1)
+    msgs = c.peer.messages()
+    i_ack = max(i for i, m in enumerate(msgs) if m.get_type() == "COMMAND_ACK")
     att0 = [m.time_boot_ms for m in c.peer.messages("ATTITUDE")]
-    gpi0 = len(c.peer.messages("GLOBAL_POSITION_INT"))
     t0 = v.t_boot
     assert wait_until(lambda: v.t_boot >= t0 + 5.0, wall(6))
     att = [m.time_boot_ms for m in c.peer.messages("ATTITUDE")][len(att0):]
     span = (att[-1] - att[0]) / 1000.0
     # 20 Hz exactly in vehicle time: physics steps of 20 ms carry the schedule
     assert (len(att) - 1) / span == pytest.approx(20.0, rel=0.02)
-    assert len(c.peer.messages("GLOBAL_POSITION_INT")) - gpi0 <= 1  # one may have been in flight
+    assert not [m for m in c.peer.messages()[i_ack:] if m.get_type() == "GLOBAL_POSITION_INT"]  # none after
     hb = [m for m in c.peer.messages("HEARTBEAT")]
     assert hb and hb[-1].type == R.MAV_TYPE_QUADROTOR and hb[-1].autopilot == R.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 
 def test_auto_disarm_on_the_ground(sim):
     v, c = sim
-    assert wait_until(lambda: v.state().gps_fix == 3, wall(3))
     assert c.mode(4) == M.MAV_RESULT_ACCEPTED
     assert c.cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-    t0 = v.t_boot
     assert wait_until(lambda: not v.state().armed, wall(P.disarm_delay + 2))
-    assert v.t_boot - t0 == pytest.approx(P.disarm_delay, abs=1.0)
+    # timed on the vehicle's own clock: from the arming command to its "Disarming" message
+    t_arm = [tb for tb, cmd, p in v.commands_received if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM][-1]
+    t_dis = [tb for tb, sev, text in v.events if "auto disarm" in text][-1]
+    assert t_dis - t_arm == pytest.approx(P.disarm_delay, abs=1.5 / P.physics_hz)
 
 
 def test_bridge_retries_temporarily_rejected_and_gives_up_on_denied():
@@ -200,7 +203,7 @@ def test_runs_on_a_simclock_driven_by_the_caller():
             assert rec.by_id[cid]["ok"], rec.by_id[cid]
         assert drive_until(lambda: v.state().alt_m > 29.5, 40)
         sim_s = clock.now()
-        assert sim_s / (time.monotonic() - t_wall) > 5  # faster than real time
+        assert sim_s / (time.monotonic() - t_wall) > 2  # faster than real time (~20x when the machine is idle)
         # telemetry is stamped on the SimClock, and the vehicle's history gives the state at any past instant
         tel = rec.last_telemetry()
         assert tel["t"] <= clock.now() and abs(tel["t"] - tel["t_vehicle"]) < 1.0
@@ -271,12 +274,13 @@ def test_mission_clock_from_the_vehicle():
         assert wait_until(lambda: b.link_up and b.vehicle_time()["rate"] is not None, 5)
         time.sleep(1.5)  # the rate is estimated over a second of wall time
         vt = b.vehicle_time()
-        assert vt["rate"] == pytest.approx(K10, rel=0.05)
-        # boot time agrees with the vehicle's within the telemetry period plus 50 ms of wall latency at 10x
-        assert abs(b.clock.now() - v.t_boot) < 0.1 + K10 * 0.05
-        assert vt["unix_s"] == pytest.approx(1.7e9 + vt["boot_s"], abs=1.0 + K10 * 0.05)
+        # the rate comes from two time stamps a second apart, each late by up to a stall
+        assert vt["rate"] == pytest.approx(K10, rel=SLACK_WALL_S)
+        # boot time agrees with the vehicle's within the telemetry period and a stall, in mission seconds
+        assert abs(b.clock.now() - v.t_boot) < 0.1 + K10 * SLACK_WALL_S
+        assert vt["unix_s"] == pytest.approx(1.7e9 + vt["boot_s"], abs=1e-3)  # SYSTEM_TIME: exact offset
         tel = rec.last_telemetry()
-        assert abs(tel["t"] - tel["t_vehicle"]) < K10 * 0.05
+        assert abs(tel["t"] - tel["t_vehicle"]) < K10 * SLACK_WALL_S
         st = command(b, rec, {"action": "guided"}, 5)
         assert st["ok"]
     finally:

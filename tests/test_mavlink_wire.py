@@ -15,7 +15,7 @@ from afar_blocks.core.autopilot import AutopilotBridge
 from afar_blocks.core.field import AFAR_FIELD
 from afar_blocks.core.geodesy import metres_per_degree
 from afar_blocks.core.geofence import Geofence, GeofenceViolation
-from afar_blocks.core.mavlink_transport import mavlink2 as M, open_transport, pack
+from afar_blocks.core.mavlink_transport import mavlink2 as M, open_transport
 from mavlink_testutil import RawPeer, Recorder, wait_until
 
 BOX = AFAR_FIELD.drone_box
@@ -159,3 +159,20 @@ def test_the_send_path_itself_refuses_a_forged_target():
         assert bridge.stats()["fence_blocked"] == 7
         wire = [m for m in peer.messages() if m.get_type() != "HEARTBEAT"]
         assert len(wire) == 1 and wire[0].lat_int == 357280000
+
+
+def test_a_target_that_could_not_be_written_is_held_not_reported_sent():
+    """A UDP socket with no peer yet drops what it is given: the bridge must not claim the target went out."""
+    rec = Recorder()
+    bridge = AutopilotBridge("udpin:127.0.0.1:0", on_status=rec.on_status)
+    bridge._tr = open_transport("udpin:127.0.0.1:0")  # bound, but nobody has spoken to it: nowhere to send
+    try:
+        bridge._link_up = True
+        bridge._speed_dirty, bridge._speed_have = False, bridge.fence.speed_cap_mps
+        bridge._take_target(1, {"lat": 35.728, "lon": -78.698, "alt_m": 40.0})
+    finally:
+        bridge._tr.close()
+    st = rec.find("target", id=1)
+    assert st["result"] == "held" and bridge._pending_target is not None
+    assert not rec.find("target", result="sent")
+    assert bridge.stats().get("targets_sent", 0) == 0 and bridge.stats()["tx_dropped"] == 1

@@ -272,6 +272,7 @@ class AutopilotBridge:
         if t is not None and t is not threading.current_thread():
             t.join(timeout)
         self._thread = None
+        self._inbox.clear()  # nothing queued survives a stop
         for s in (self._wake_r, self._wake_w):
             if s is not None:
                 try:
@@ -383,6 +384,7 @@ class AutopilotBridge:
         self._stream_queue = collections.deque()
         self._stream_op = None
         self._streams_requested_t = None
+        self._stream_refused = set()
         self._pending_target = None  # (id, FenceDecision, msg)
         self._skip_ack = None  # (command id, clock deadline): the ACK of a superseded command still to come
 
@@ -715,11 +717,11 @@ class AutopilotBridge:
         self._request_streams()
         self._try_send_target()
 
-    def _set_link_down(self, why: str):
+    def _set_link_down(self, why: str, **kw):
         self._link_up = False
         self._down_since = self._last_hb_t if self._last_hb_t is not None else self.clock.now()
         self._count("link_losses")
-        self._status("link", False, why, up=False, target_system=self._tsys)
+        self._status("link", False, why, up=False, target_system=self._tsys, **kw)
 
     def _request_streams(self):
         iv_tel = int(round(1e6 / self.telemetry_hz))
@@ -751,7 +753,7 @@ class AutopilotBridge:
         if self._link_up and self._last_hb_t is not None:
             if now - self._last_hb_t >= self.heartbeat_timeout_s and mono - self._last_hb_mono >= mw:
                 self._set_link_down(f"no heartbeat from autopilot {self._tsys} for "
-                                    f"{now - self._last_hb_t:.1f} s")
+                                    f"{now - self._last_hb_t:.1f} s", silent_s=now - self._last_hb_t)
         elif not self._ever_up and not self._wait_reported and self._started_t is not None:
             waited = mono - self._started_mono
             if ((now - self._started_t >= self.heartbeat_timeout_s and waited >= mw)
@@ -839,7 +841,10 @@ class AutopilotBridge:
             self._try_send_target()
         elif op.kind == "stream":
             self._stream_op = None
-            if not ok:
+            if ok:
+                self._stream_refused.discard(op.value)
+            elif op.value not in self._stream_refused:  # say it once, not at every re-request
+                self._stream_refused.add(op.value)
                 self._status("streams", False, f"message interval for id {op.value}: {result}", result=result,
                              message_id=op.value)
             self._next_stream()
@@ -959,10 +964,16 @@ class AutopilotBridge:
             tb, self._tsys, self._tcomp, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask, d.lat_e7, d.lon_e7, d.alt_m,
             0, 0, 0, 0, 0, 0, yaw, 0)
         try:
-            self._wire_send(wire)
+            written = self._wire_send(wire)
         except GeofenceViolation as exc:
             self._count("targets_blocked")
             self._target_status(tid, "blocked", d, msg, False, str(exc))
+            return
+        if not written:  # the link failed under us: keep it for when it is back
+            if self._pending_target is None:
+                self._pending_target = (tid, d, msg)
+                self._count("targets_held")
+                self._target_status(tid, "held", d, msg, True, "could not be written: held until the link is back")
             return
         self._count("targets_sent")
         if d.action == "clipped":
@@ -1026,10 +1037,11 @@ class AutopilotBridge:
                     raise GeofenceViolation(f"speed {v} outside {self.fence.speed_min_mps}.."
                                             f"{self.fence.speed_cap_mps} m/s")
 
-    def _wire_send(self, msg) -> None:
-        """The only path to the autopilot. Raises GeofenceViolation (and sends nothing) for anything not allowed."""
+    def _wire_send(self, msg) -> bool:
+        """The only path to the autopilot. Raises GeofenceViolation (and sends nothing) for anything not allowed;
+        returns whether the bytes were handed to the transport."""
         if self._tr is None:
-            return
+            return False
         buf = pack(self._mav, msg)
         try:
             self._check_wire(msg, buf)
@@ -1038,10 +1050,12 @@ class AutopilotBridge:
             self._status("error", False, f"blocked before the wire: {exc}")
             raise
         try:
-            self._tr.send(buf)
+            if not self._tr.send(buf):
+                self._count("tx_dropped")
+                return False
         except TransportClosed as exc:
             self._transport_lost(str(exc))
-            return
+            return False
         typ = msg.get_type()
         self._count("tx_messages")
         self._count(f"tx_{typ}")
@@ -1056,3 +1070,4 @@ class AutopilotBridge:
                 self._log.write(rec)
             except ValueError:
                 pass
+        return True

@@ -44,7 +44,7 @@ import random
 import select
 import threading
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, fields, replace
 
 from ..core.clock import Clock, WallClock
 from ..core.field import AFAR_LAUNCH
@@ -213,6 +213,7 @@ class VehicleSim:
         self.counters = collections.Counter()
         self.received_targets = collections.deque(maxlen=20000)
         self.commands_received = collections.deque(maxlen=5000)
+        self.events = collections.deque(maxlen=5000)  # (t_boot, severity, text) of every STATUSTEXT
         self._history = collections.deque(maxlen=max(10, int(history_s * self.params.physics_hz)))
         self._reset_vehicle()
 
@@ -289,6 +290,11 @@ class VehicleSim:
                     self._dr_v = (self._rng.gauss(0, self.params.dead_reckon_mps),
                                   self._rng.gauss(0, self.params.dead_reckon_mps))
                 self._drop_until = end
+
+    def gps_restore(self) -> None:
+        """End a GPS dropout now."""
+        with self._lock:
+            self._drop_until = min(self._drop_until, self._tb)
 
     def inject_ack(self, command: int, result: int, count: int = 1) -> None:
         """Answer the next ``count`` COMMAND_LONG/INTs with this command id with ``result`` (without acting)."""
@@ -789,6 +795,7 @@ class VehicleSim:
                 self.counters["callback_errors"] += 1
 
     def _statustext(self, severity, text):
+        self.events.append((self._tb, int(severity), text))
         self._send(self._mav.statustext_encode(severity, text[:50].encode("ascii", "replace"), 0, 0))
 
     def _ack(self, command, result, src, text=""):
