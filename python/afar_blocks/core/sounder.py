@@ -19,9 +19,14 @@ spectrum over the pilot's band only and inverse transformed at a small size (819
 apart, half a chip). All hypotheses of a sub-range are one batched FFT. The +-``max_cfo_hz`` range is split into
 sub-ranges searched in turn, one per window, starting at the last known offset, so that acquisition costs a
 few milliseconds per period instead of one big search; a peak at the edge of a sub-range (a strong signal's
-sidelobe) extends the search to the neighbour on the same window. A peak above the acquisition threshold
-(13 dB above the mean correlation power: about 1e-3 false alarms per search over ~1e6 cells) is confirmed by
-one tracking step on the same window.
+sidelobe) extends the search to the neighbour on the same window. About 1e6 cells are searched per window, so
+noise alone peaks near 11.6 dB above the mean correlation power: the few strongest cells above 10.5 dB are
+candidates; the best one is refined by a tracking step and believed at once if its refined post-correlation SNR
+clears 15 dB (noise never does), and otherwise the candidates are verified on the next window, on independent
+data, where only their own few cells are looked at (11 dB: a false lock about once in 1e4 windows of noise).
+This acquires in one or two windows down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the
+pilot is held down to ~ -25 dB. AERPAW's quality is within one standard deviation of its pure-noise value from
+about -20 dB down, so the lock outlasts the information AERPAW's reading carried.
 
 *Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase
 drift from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward).
@@ -104,17 +109,23 @@ class PnSounder:
 
     Parameters: ``spec`` (the pilot, :class:`PilotSpec`), ``rx_gain_db`` (subtracted from power_db, as AERPAW
     did), ``max_cfo_hz`` (carrier search range, +-), ``max_bad_fraction`` (NaN/inf share above which a window
-    gives no reading), ``detect_threshold_db`` (post-correlation SNR for a detection; 10 dB is a false alarm
-    about once in 2000 windows, and sits below where AERPAW's quality is pure noise), ``acq_threshold_db``
-    (acquisition peak over the mean correlation power), ``acq_bins_per_period`` (carrier hypotheses searched
-    per window while acquiring: the cost knob), ``max_misses`` (windows without detection before acquiring
-    again), ``track_cfo_hz`` (how far the carrier may move between two windows).
+    gives no reading), ``detect_threshold_db`` (post-correlation SNR for a detection while locked; 10 dB is a
+    false alarm about once in 2000 windows, and sits below where AERPAW's quality is pure noise),
+    ``acq_threshold_db`` / ``confirm_threshold_db`` / ``strong_threshold_db`` (acquisition: candidate cells,
+    their verification on the next window, immediate lock), ``acq_candidates`` (candidates per window),
+    ``acq_bins_per_period`` (carrier hypotheses searched per window while acquiring: the cost knob),
+    ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
+    may move between two windows).
+
+    Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``;
+    ``locked``; ``last_info`` (diagnostics of the last window).
     """
 
     def __init__(self, spec: PilotSpec = AFAR_PILOT, *, rx_gain_db: float = 0.0, max_cfo_hz: float = 12e3,
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
-                 acq_threshold_db: float = 13.0, acq_bins_per_period: int = 160, max_misses: int = 4,
-                 track_cfo_hz: float = 100.0):
+                 acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
+                 strong_threshold_db: float = 15.0, acq_candidates: int = 3,
+                 acq_bins_per_period: int = 160, max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
         if not 0 <= max_cfo_hz < spec.samp_rate / 4:
@@ -129,6 +140,10 @@ class PnSounder:
         self.max_bad_fraction = float(max_bad_fraction)
         self.detect_threshold = 10.0 ** (detect_threshold_db / 10.0)
         self.acq_threshold = 10.0 ** (acq_threshold_db / 10.0)
+        self.acq_strong = 10.0 ** (13.0 / 10.0)  # a peak this strong is not noise (1e-3 per search of 1e6 cells)
+        self.confirm_threshold_db = float(confirm_threshold_db)
+        self.strong_threshold_db = float(strong_threshold_db)
+        self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
@@ -189,7 +204,7 @@ class PnSounder:
         self.last_cfo_hz = 0.0
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
-        self._acq_done: set[tuple[int, int]] = set()
+        self._pending: list[tuple[float, float]] = []
         self.periods = 0
         self.readings = 0
         self.detections = 0
@@ -293,6 +308,7 @@ class PnSounder:
     def _start_acquisition(self) -> None:
         self.track = None
         self._acq_queue = []
+        self._pending = []
 
     def _reading(self, res: dict, t: float) -> dict | None:
         c = res["c"]
@@ -472,13 +488,14 @@ class PnSounder:
         return out
 
     def _search(self, X: np.ndarray, lo: int, hi: int):
-        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid). Returns (best bin,
-        best lag in samples, peak / mean correlation power over the lags of that hypothesis)."""
+        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid). Per hypothesis: the
+        peak over the mean correlation power of its lags, and the lag of that peak (samples)."""
         L, W, M, bh = self.L, self.W, self.M, self.bh
         H = hi - lo + 1
         idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % L
         view = np.lib.stride_tricks.sliding_window_view(X[idx], W)[:H]
-        best = (-1.0, lo, 0)
+        ratios = np.empty(H)
+        lags = np.empty(H)
         chunk = 32
         B = np.empty((min(chunk, H), M), dtype=np.complex64)
         for s in range(0, H, chunk):
@@ -492,14 +509,27 @@ class PnSounder:
             p = F.real ** 2
             p += F.imag ** 2
             am = np.argmax(p, axis=1)
-            ratio = p[np.arange(n), am] * M / np.maximum(p.sum(axis=1), 1e-30)
-            j = int(np.argmax(ratio))
-            if ratio[j] > best[0]:
-                best = (float(ratio[j]), lo + s + j, int(am[j]))
-        return best[1], best[2] * self.acq_lag_step, best[0]
+            ratios[s:s + n] = p[np.arange(n), am] * M / np.maximum(p.sum(axis=1), 1e-30)
+            lags[s:s + n] = am * self.acq_lag_step
+        return ratios, lags
+
+    def _locked(self, res: dict, ratio: float) -> dict:
+        self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
+        self.track.n_fixes = 1
+        self.last_cfo_hz = res["cfo_hz"]
+        self.last_delay = res["delay"]
+        self._pending = []
+        res["acq_ratio_db"] = 10 * math.log10(max(ratio, 1e-30))
+        return res
 
     def _acquire(self, x: np.ndarray, good: float) -> dict:
-        X = sfft.fft(x)
+        # candidates of the previous window, verified on this one
+        pending, self._pending = self._pending, []
+        for cfo, tau in pending:
+            res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
+            if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
+                return self._locked(res, 0.0)
+        X = sfft.fft(x, workers=1)
         if not self._acq_queue:
             self._acq_queue = self._subranges()
             self._acq_pos_i = 0
@@ -507,12 +537,15 @@ class PnSounder:
         i = self._acq_pos_i % n
         lo, hi = self._acq_queue[i]
         self._acq_pos_i = (i + 1) % n
-        d, tau, ratio = self._search(X, lo, hi)
+        r, g = self._search(X, lo, hi)
+        bins, ratios, lags = [np.arange(lo, hi + 1)], [r], [g]
         searched = {(lo, hi)}
-        # a peak at the edge of the sub-range may be the sidelobe of a strong pilot next door: look there too
+        # a strong peak at the edge of the sub-range may be the Doppler sidelobe of a pilot next door: look there
         for _ in range(n):
-            if ratio < self.acq_threshold:
+            j = int(np.argmax(r))
+            if r[j] < self.acq_strong:
                 break
+            d = lo + j
             if d - lo <= 1 and lo > -self.max_bin:
                 nb = (max(-self.max_bin, lo - self.acq_bins_per_period), lo - 1)
             elif hi - d <= 1 and hi < self.max_bin:
@@ -522,24 +555,38 @@ class PnSounder:
             if nb in searched:
                 break
             searched.add(nb)
-            d2, tau2, ratio2 = self._search(X, *nb)
             lo, hi = nb
-            if ratio2 > ratio:
-                d, tau, ratio = d2, tau2, ratio2
-            else:
+            r, g = self._search(X, lo, hi)
+            bins.append(np.arange(lo, hi + 1))
+            ratios.append(r)
+            lags.append(g)
+        bins, ratios, lags = np.concatenate(bins), np.concatenate(ratios), np.concatenate(lags)
+        best = float(ratios.max())
+        # Candidates: the strongest cells above the acquisition threshold (not sidelobes of one another). With
+        # ~1e6 cells searched, noise alone reaches ~11.6 dB, so a candidate is believed on this window only if
+        # its refined peak is far above that (strong_threshold_db); otherwise it is verified on the next window,
+        # independent data, where only its own few cells are looked at (confirm_threshold_db).
+        order = np.argsort(ratios)[::-1]
+        picked = []
+        for k in order[: 8 * self.acq_candidates]:
+            if ratios[k] < self.acq_threshold or len(picked) >= self.acq_candidates:
                 break
-        if ratio >= self.acq_threshold:
-            res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
-            if res["detected"]:
-                self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
-                self.track.n_fixes = 1
-                self.last_cfo_hz = res["cfo_hz"]
-                self.last_delay = res["delay"]
-                res["acq_ratio_db"] = 10 * math.log10(ratio)
-                return res
+            d, tau = int(bins[k]), float(lags[k])
+            if any(abs(d - d2) <= 1 and abs(_wrap(tau - t2, self.L)) <= 2 * self.acq_lag_step for d2, t2 in picked):
+                continue
+            picked.append((d, tau))
+        self._pending = []
+        for n_c, (d, tau) in enumerate(picked):
+            if n_c == 0:
+                res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
+                if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
+                    return self._locked(res, best)
+                self._pending.append((res["cfo_hz"], res["delay"]))
+            else:
+                self._pending.append((d * self.df, tau))
         # not found: AERPAW's readings at the last known carrier and phase, nothing calibrated
         dl = int(round(self.last_cfo_hz / self.df))
         R = X[(self.band_idx + dl) % self.L].astype(np.complex128) * self.Qc_band
         c = self._c_from_R(R, self.last_delay % self.sps) / good
-        return {"detected": False, "c": c, "acq_ratio_db": 10 * math.log10(max(ratio, 1e-30)),
+        return {"detected": False, "c": c, "acq_ratio_db": 10 * math.log10(max(best, 1e-30)),
                 "cfo_hz": math.nan, "delay": math.nan}
