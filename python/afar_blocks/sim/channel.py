@@ -72,7 +72,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 def load_params(path=None, overrides: dict | None = None) -> dict:
     """The channel parameters: DEFAULTS, then the JSON file (``afar_channel.json`` unless ``path``; a missing
-    default file is allowed, a missing given file is not), then ``overrides`` (nested dicts merge, so
+    default file gives a warning and the uncalibrated defaults, a missing given file an error), then ``overrides`` (nested dicts merge, so
     ``{"shadowing": {"std_db": 0}}`` changes only that value)."""
     params = copy.deepcopy(DEFAULTS)
     p = PARAMS_PATH if path is None else Path(path)
@@ -83,6 +83,10 @@ def load_params(path=None, overrides: dict | None = None) -> dict:
             raise ValueError(f"{p}: not valid JSON ({exc})") from exc
     elif path is not None:
         raise ValueError(f"{p}: no such channel parameter file")
+    else:
+        import warnings
+        warnings.warn(f"{p} is missing: the twin runs on uncalibrated defaults (run bench/calibrate_twin.py)",
+                      RuntimeWarning, stacklevel=2)
     return _merge(params, overrides or {})
 
 
