@@ -295,7 +295,7 @@ def test_nan_samples_are_counted_and_dropped():
     assert snd.dropped_periods() == 1
     assert len(r) == 9 and ps.size == 10 and np.isnan(ps[6]) and np.all(np.isfinite(np.delete(ps, 6)))
     t = col(r, "t")
-    assert not np.any(np.isclose(t, (6.5) * L / FS))  # no reading for the garbage period
+    assert not np.any(np.abs(t - 6.5 * L / FS) < 1e-3)  # no reading for the garbage period
     good = [v for v in r if not math.isnan(v["snr_db"])]
     for key in ("power_db", "quality_db", "snr_db", "rss_dbfs", "cfo_hz", "delay_samples"):
         assert np.all(np.isfinite(col(good, key)))
