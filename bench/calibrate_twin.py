@@ -134,11 +134,12 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
                     "ysat": psat - SAT_MARGIN - f["nf"] - f["c0"], "logd": d["logd"], "g": d["ground"],
                     "pr": d["pr"], "pd": d["pd"], "el": d["el_deg"]})
     K = len(flights)
-    names = ["exponent", "depth_db", "sharpness", "log_std", "block_db", "log_block_std", "block_c0", "block_c1"]
+    names = ["exponent", "depth_db", "sharpness", "log_std", "block_db", "log_block_std", "block_c0", "block_c1",
+             "block_c2"]
 
     def unpack(x):
-        v = dict(zip(names, x[:8]))
-        v["link"] = x[8:8 + K]
+        v = dict(zip(names, x[:9]))
+        v["link"] = x[9:9 + K]
         return v
 
     def mean(o, v):
@@ -151,7 +152,8 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
         tot = 0.0
         for o in obs:
             mu = mean(o, v)
-            pb = np.clip(expit(v["block_c0"] + v["block_c1"] * (o["el"] - 30.0) / 10.0), 1e-6, 1 - 1e-6)
+            pb = np.clip(expit(v["block_c0"] + v["block_c1"] * (o["el"] - 30.0) / 10.0
+                               + v["block_c2"] * (o["logd"] - 2.0)), 1e-6, 1 - 1e-6)
             lp1, lp2 = np.log1p(-pb), np.log(pb)
             c = o["clean"]
             z1 = (o["y"][c] - mu[c]) / s1
@@ -165,9 +167,9 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
                                      lp2[c] + log_ndtr((mu[c] - A - o["ysat"]) / s2)], axis=0))
         return tot
 
-    x0 = np.r_[2.5, 12.0, 4.0, np.log(6.0), 20.0, np.log(8.0), -1.5, -0.5, np.full(K, 110.0)]
+    x0 = np.r_[2.5, 12.0, 4.0, np.log(6.0), 20.0, np.log(8.0), -1.5, -0.5, 0.0, np.full(K, 110.0)]
     bounds = ([(1.5, 6.0), (0.0, 40.0), (0.5, 40.0), (np.log(1), np.log(30)), (5.0, 50.0), (np.log(1), np.log(30)),
-               (-8.0, 4.0), (-5.0, 5.0)] + [(40, 200)] * K)
+               (-8.0, 4.0), (-5.0, 5.0), (-10.0, 10.0)] + [(40, 200)] * K)
     if fixed:
         for i, v in fixed.items():
             bounds[i] = (v, v)
@@ -177,7 +179,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
     return {"exponent": float(v["exponent"]), "depth_db": float(v["depth_db"]), "sharpness": float(v["sharpness"]),
             "std_db": float(np.exp(v["log_std"])), "block_db": float(v["block_db"]),
             "block_std_db": float(np.exp(v["log_block_std"])), "block_c0": float(v["block_c0"]),
-            "block_c1": float(v["block_c1"]), "link_db": [float(u) for u in v["link"]], "nll": float(res.fun),
+            "block_c1": float(v["block_c1"]), "block_c2": float(v["block_c2"]), "link_db": [float(u) for u in v["link"]], "nll": float(res.fun),
             "converged": bool(res.success)}, None
 
 
@@ -186,9 +188,13 @@ def pattern_at(fit, el_deg):
     return -fit["depth_db"] * abs(np.sin(np.radians(el_deg))) ** fit["sharpness"]
 
 
-def p_block(fit, el_deg):
+def p_block(fit, el_deg, logd=None):
+    """P(blocked) at an elevation (deg) and log10 distance (default: that of 40 m altitude)."""
     from scipy.special import expit
-    return expit(fit["block_c0"] + fit["block_c1"] * (np.asarray(el_deg, float) - 30.0) / 10.0)
+    el = np.asarray(el_deg, float)
+    if logd is None:
+        logd = np.log10((40.0 - 1.5) / np.maximum(np.sin(np.radians(el)), 1e-3))
+    return expit(fit["block_c0"] + fit["block_c1"] * (el - 30.0) / 10.0 + fit.get("block_c2", 0.0) * (logd - 2.0))
 
 
 def mean_for(f, d, fit, k):
@@ -243,9 +249,9 @@ def fit_variogram(hc, gam, cnt):
 
 
 # ------------------------------------------------------------------------------------------ fast fading
-def posterior_blocked(fit, y, mu, el_deg):
+def posterior_blocked(fit, y, mu, el_deg, logd):
     """Posterior probability that a clean reading came from the blocked state of the mixture."""
-    pb = np.clip(p_block(fit, el_deg), 1e-9, 1 - 1e-9)
+    pb = np.clip(p_block(fit, el_deg, logd), 1e-9, 1 - 1e-9)
     s1, s2, A = fit["std_db"], fit["block_std_db"], fit["block_db"]
     l1 = np.log1p(-pb) - 0.5 * ((y - mu) / s1) ** 2 - np.log(s1)
     l2 = np.log(pb) - 0.5 * ((y - mu + A) / s2) ** 2 - np.log(s2)
@@ -343,7 +349,7 @@ def main(argv=None):
     # ---- 2. mean link and the clear/blocked mixture, pooled; per flight the exponent, spread and link
     pooled, _ = tobit_fit(testbed, dt)
     fixed = {1: pooled["depth_db"], 2: pooled["sharpness"], 4: pooled["block_db"],
-             5: np.log(pooled["block_std_db"]), 6: pooled["block_c0"], 7: pooled["block_c1"]}
+             5: np.log(pooled["block_std_db"]), 6: pooled["block_c0"], 7: pooled["block_c1"], 8: pooled["block_c2"]}
     per = [tobit_fit([f], [d], fixed=fixed)[0] for f, d in zip(testbed, dt)]
     emu = [tobit_fit([f], [d], fixed=fixed)[0] for f, d in zip(emulator, de_)]
 
@@ -363,7 +369,7 @@ def main(argv=None):
         clean = (Q >= Q_CLEAN) & (P < f["psat"] - SAT_MARGIN) & consistent(f, P)
         artefact = float(np.mean((Q >= Q_CLEAN) & ~consistent(f, P)))
         flicker = float(np.mean((Q < Q_NOISE) & (P >= f["nf"] + 6.0)))
-        wb = posterior_blocked(fit_k, y, mu, d["el_deg"])
+        wb = posterior_blocked(fit_k, y, mu, d["el_deg"], d["logd"])
         clear = clean & (wb < 0.5)
         r = y - mu
         resid_real[f["name"]] = (r, clear)
@@ -445,7 +451,8 @@ def main(argv=None):
                          "sharpness": round(pooled["sharpness"], 2)}
     params["shadowing"].update({"std_db": round(clear_std, 2), "corr_m": round(vpool["corr_m"], 1),
                                 "block_db": round(pooled["block_db"], 2), "block_std_db": round(pooled["block_std_db"], 2),
-                                "block_c0": round(pooled["block_c0"], 3), "block_c1": round(pooled["block_c1"], 3)})
+                                "block_c0": round(pooled["block_c0"], 3), "block_c1": round(pooled["block_c1"], 3),
+                                "block_c2": round(pooled["block_c2"], 3)})
     params["fast_fading"] = {"std_db": round(fast_move, 2), "hover_std_db": round(fast_hover, 2),
                              "tau_s": round(tau, 3), "corr_m": round(corr_fast, 3)}
     params["yaw"] = {"harmonics": [[round(a, 2), round(b, 2)] for a, b in harmonics]}
@@ -508,7 +515,7 @@ def main(argv=None):
                 r = ReadingTwin(ch).readings(f["t"][d["mask"]], d["e"], d["n"], d["alt"], d["yaw"], d["pitch"], d["roll"])
                 y = r["power_db"] - f["nf"] - f["c0"]
                 clean = (r["quality_db"] >= Q_CLEAN) & (r["power_db"] < f["psat"] - SAT_MARGIN)
-                clear = clean & (posterior_blocked(pooled, y, mu, d["el_deg"]) < 0.5)
+                clear = clean & (posterior_blocked(pooled, y, mu, d["el_deg"], d["logd"]) < 0.5)
                 be, bn, br, _ = bin_residuals(f["t"][d["mask"]][clear], d["e"][clear], d["n"][clear], (y - mu)[clear])
                 _, g_, c_ = variogram(be, bn, br, edges)
                 acc[0] += np.nan_to_num(g_ * c_)
@@ -634,7 +641,7 @@ def compare(testbed, datas, params, pooled, out, seeds, gam_pool, cnt_pool, hc, 
             tw_Q.append(r["quality_db"])
             y = r["power_db"] - f["nf"] - f["c0"]
             clean = (r["quality_db"] >= Q_CLEAN) & (r["power_db"] < f["psat"] - SAT_MARGIN)
-            clear = clean & (posterior_blocked(pooled, y, mu, d["el_deg"]) < 0.5)
+            clear = clean & (posterior_blocked(pooled, y, mu, d["el_deg"], d["logd"]) < 0.5)
             twin_resid.append((y - mu)[clean])
             be, bn, br, _ = bin_residuals(f["t"][m][clear], d["e"][clear], d["n"][clear], (y - mu)[clear])
             _, g_, c_ = variogram(be, bn, br, edges)

@@ -13,7 +13,7 @@ at once (numpy arrays, ENU metres of ``AFAR_FIELD.frame``):
   clear, ``std_db`` times a Gaussian random field over the drone's horizontal position with exponential
   covariance ``exp(-r / corr_m)`` (Gudmundson); where it is blocked, ``block_db`` lower with ``block_std_db``;
   blocked where a second correlated field (``block_corr_m``) falls below a probability that decreases with the
-  elevation angle (logistic: ~50 % near the horizon, ~1 % at 45 deg on the records). Both fields are drawn
+  elevation angle and rises with distance (logistic, fitted on the records). Both fields are drawn
   once per seed on a periodic grid by circulant embedding and interpolated bilinearly, so a revisit sees the
   same value; the records' abrupt 20..30 dB drop-outs lasting seconds are this blockage;
 - fast fading (the reading-to-reading spread; drawn by the twins, see ``twin_readings.ReadingTwin``):
@@ -322,20 +322,25 @@ class AfarChannel:
             g = g + a * np.cos(k * phi) + b * np.sin(k * phi)
         return g
 
-    def block_probability(self, el_deg):
-        """Probability that the line of sight is blocked at this elevation (deg): logistic, falling with
-        elevation (the air-to-ground line-of-sight model fitted on the records)."""
+    def block_probability(self, el_deg, d3=None):
+        """Probability that the line of sight is blocked at this elevation (deg) and 3-D distance (m; default:
+        that of the search altitude): logistic, falling with elevation and rising with distance (the
+        air-to-ground line-of-sight model fitted on the records)."""
         from scipy.special import expit
         sh = self.params["shadowing"]
+        el = np.asarray(el_deg, float)
         if sh.get("block_db", 0.0) <= 0:
-            return np.zeros(np.shape(el_deg))
-        return expit(sh["block_c0"] + sh["block_c1"] * (np.asarray(el_deg, float) - 30.0) / 10.0)
+            return np.zeros(np.shape(el))
+        if d3 is None:
+            d3 = (AFAR_FIELD.search_alt_m - self.rover_h) / np.maximum(np.sin(np.radians(el)), 1e-3)
+        logd = np.log10(np.maximum(np.asarray(d3, float), 1.0))
+        return expit(sh["block_c0"] + sh["block_c1"] * (el - 30.0) / 10.0 + sh.get("block_c2", 0.0) * (logd - 2.0))
 
     def blocked(self, e, n, alt):
         """True where the line of sight is blocked: a second correlated field below the elevation-dependent
         threshold (the same place at the same altitude is always blocked or always clear)."""
-        _, _, el = self.geometry(e, n, alt)
-        p = self.block_probability(np.degrees(el))
+        _, d3, el = self.geometry(e, n, alt)
+        p = self.block_probability(np.degrees(el), d3)
         return _norm_cdf(self.block.unit(e, n)) < p
 
     def shadowing_db(self, e, n, alt=None):
