@@ -158,6 +158,33 @@ class VehicleClock(Clock):
             time.sleep(min(0.05, max(left / max(self._rate, 1e-3), 0.0005)))
 
 
+def position_telemetry(m, now: float, *, armed: bool, mode: str | None, gps_fix: int, satellites: int,
+                       attitude=None, battery_pct: float = math.nan) -> dict:
+    """A ``telemetry`` dict (DESIGN.md keys and a few more) from a GLOBAL_POSITION_INT message and what the
+    other streams said last (HEARTBEAT: armed, mode; GPS_RAW_INT: fix, satellites; ATTITUDE: (roll, pitch,
+    yaw) in radians; SYS_STATUS: battery). Positions are NaN while the autopilot reports 0, 0."""
+    have_pos = not (m.lat == 0 and m.lon == 0)
+    if m.hdg != 65535:
+        heading = m.hdg / 100.0
+    elif attitude is not None:
+        heading = math.degrees(attitude[2]) % 360.0
+    else:
+        heading = math.nan
+    return {"t": now,
+            "lat": m.lat / E7 if have_pos else math.nan,
+            "lon": m.lon / E7 if have_pos else math.nan,
+            "alt_m": m.relative_alt / 1000.0 if have_pos else math.nan,
+            "heading_deg": heading,
+            "vn_mps": m.vx / 100.0, "ve_mps": m.vy / 100.0, "vd_mps": m.vz / 100.0,
+            "armed": bool(armed), "mode": mode or "UNKNOWN", "gps_fix": int(gps_fix),
+            "gps_ok": bool(gps_fix >= 3 and have_pos),
+            "t_vehicle": m.time_boot_ms / 1000.0,
+            "roll_deg": math.degrees(attitude[0]) if attitude else math.nan,
+            "pitch_deg": math.degrees(attitude[1]) if attitude else math.nan,
+            "satellites": int(satellites),
+            "battery_pct": battery_pct}
+
+
 class _Op:
     """One COMMAND_LONG in flight: sent, waiting for its ACK (or an observed state), retried on silence."""
 
@@ -614,27 +641,8 @@ class AutopilotBridge:
         if self.clock is self.vehicle_clock:
             now = self.clock.now()
         self._last_pos_t = now
-        have_pos = not (m.lat == 0 and m.lon == 0)
-        if m.hdg != 65535:
-            heading = m.hdg / 100.0
-        elif self._att is not None:
-            heading = math.degrees(self._att[2]) % 360.0
-        else:
-            heading = math.nan
-        fix = self._gps_fix
-        tel = {"t": now,
-               "lat": m.lat / E7 if have_pos else math.nan,
-               "lon": m.lon / E7 if have_pos else math.nan,
-               "alt_m": m.relative_alt / 1000.0 if have_pos else math.nan,
-               "heading_deg": heading,
-               "vn_mps": m.vx / 100.0, "ve_mps": m.vy / 100.0, "vd_mps": m.vz / 100.0,
-               "armed": self._armed, "mode": self.mode or "UNKNOWN", "gps_fix": int(fix),
-               "gps_ok": bool(fix >= 3 and have_pos),
-               "t_vehicle": tb,
-               "roll_deg": math.degrees(self._att[0]) if self._att else math.nan,
-               "pitch_deg": math.degrees(self._att[1]) if self._att else math.nan,
-               "satellites": int(self._gps_sats),
-               "battery_pct": self._battery_pct}
+        tel = position_telemetry(m, now, armed=self._armed, mode=self.mode, gps_fix=self._gps_fix,
+                                 satellites=self._gps_sats, attitude=self._att, battery_pct=self._battery_pct)
         self._last_tel = tel
         self._count("telemetry")
         cb = self.on_telemetry

@@ -203,6 +203,7 @@ class VehicleSim:
         self._truth_every = max(1, int(round(self.params.physics_hz / truth_hz))) if truth_hz > 0 else 0
         self._truth = None
         self.on_send = on_send
+        self.capture = None  # offline use: a callable that receives every message the vehicle would send
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread = None
@@ -772,7 +773,12 @@ class VehicleSim:
 
     # -- sending ---------------------------------------------------------------------------------------------
     def _send(self, msg):
-        if self._paused or self._tr is None:
+        if self._paused:
+            return
+        if self._tr is None:
+            if self.capture is not None:  # offline: messages go to the caller instead of a socket
+                self.capture(msg)
+                self.counters["tx_messages"] += 1
             return
         try:
             buf = pack(self._mav, msg)
