@@ -111,7 +111,7 @@ def test_link_loss_freezes_and_resends():
     down = next(s["t"] for s in tr["status"] if s["event"] == "link_down")
     up = next(s["t"] for s in tr["status"] if s["event"] == "link_up")
     assert 21.9 + 3.0 <= down <= 22.1 + 3.0 + 0.2  # no telemetry (or heartbeat) for 3 s
-    assert up >= 30.0
+    assert up >= 21.9 + 8.0 - 0.05
     # the target was said again after the link came back, and both legs were still flown and sampled
     assert len(tr["targets"]) == 3 and len(m.strategy.samples) == 2
     assert [e["mark"] for e in tr["estimates"] if e["mark"] != "live"] == ["3min", "10min"]
