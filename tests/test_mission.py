@@ -68,7 +68,7 @@ def fly(mission, *, t_max=800.0, dt=0.1, faults=None, seed=1):
                 link.send_target(msg)
             elif kind == "control":
                 trace["controls"].append(msg)
-                if msg["action"] == "hover":  # the sample filter's answer after the hover
+                if msg["mode"] == "hover":  # the sample filter's answer after the hover
                     mission.on_sample({"t_start": link.t, "t_end": link.t + msg["duration_s"], "accepted": True,
                                        "lat": math.nan, "lon": math.nan})
             elif kind == "estimate":
@@ -137,7 +137,7 @@ def test_refused_target_goes_back_to_the_strategy():
                 res = link.send_target(msg)
                 if not res["ok"]:
                     m.on_status(res)
-            elif kind == "control" and msg["action"] == "hover":
+            elif kind == "control" and msg["mode"] == "hover":
                 m.on_sample({"t_start": link.t, "t_end": link.t + msg["duration_s"], "accepted": True})
     assert s.refused == [(35.7400, -78.6970)]
     assert link.sent_targets and all(AFAR_FIELD.drone_box.contains(la, lo) for la, lo, _ in link.sent_targets)

@@ -290,7 +290,7 @@ class Mission:
             except Exception as exc:
                 self._error("start", exc)
             if self.strategy.sampling == "continuous":
-                self._control({"action": "continuous", "bin_s": float(getattr(self.strategy, "bin_s", 1.0))})
+                self._control({"mode": "continuous"})
         if tm >= self.cfg.end_time:
             self._set_phase("return")
             return
@@ -316,7 +316,8 @@ class Mission:
                     self._hover_id += 1
                     self._hover_until = self.t + self.leg.hover_s
                     self.leg_state = "hovering"
-                    self._control({"action": "hover", "duration_s": float(self.leg.hover_s), "id": self._hover_id})
+                    self._control({"mode": "hover", "duration_s": float(self.leg.hover_s), "t_start": self.t,
+                                   "id": self._hover_id})
                 else:
                     self._finish_leg("arrived")
             elif self.leg.replan_s > 0 and elapsed >= self.leg.replan_s:
@@ -331,7 +332,7 @@ class Mission:
         if not self._returned:
             self._returned = True
             self.leg = None
-            self._control({"action": "idle"})
+            self._control({"mode": "off"})
             if self.cfg.end_action == "hold":
                 self._command("hold", force=True)
                 self._set_phase("done")
