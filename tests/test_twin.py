@@ -110,6 +110,16 @@ def test_blockage_share_follows_the_elevation():
     assert np.mean(s[b]) < np.mean(s[~b]) - 0.7 * ch.params["shadowing"]["block_db"]
 
 
+def test_gaussian_equivalent_for_the_bound():
+    ch = AfarChannel((0.0, 0.0), seed=4)
+    g = ch.gaussian_equivalent()
+    p = ch.params
+    assert g["exponent"] == ch.draw.exponent and 2.0 <= g["exponent"] <= 5.0
+    # the mixed std is at least the clear-state std, and within the records' 7..12 dB at 100 m
+    assert p["shadowing"]["std_db"] <= g["sigma_s_db"] and 6.0 < g["sigma_s_db"] < 13.0
+    assert g["corr_m"] == p["shadowing"]["corr_m"] and 15.0 <= g["corr_m"] <= 75.0
+
+
 def test_the_null_overhead():
     """Without shadowing, the mean power within 20 m horizontally is below the 20..40 m ring (the records:
     4..10 dB), although the ring is farther."""

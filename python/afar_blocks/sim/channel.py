@@ -369,6 +369,16 @@ class AfarChannel:
     def shadowing_corr_m(self) -> float:
         return float(self.params["shadowing"]["corr_m"])
 
+    def gaussian_equivalent(self, el_deg=None) -> dict:
+        """This flight's channel as the Gaussian log-distance model a bound or an estimator assumes (the
+        arguments of ``core.bound.position_crlb``): exponent, shadowing std (clear, blocked and the blockage
+        step mixed, at ``el_deg``; default 40 m altitude 100 m out) and correlation distance, the
+        reading-to-reading std (fast fading while moving) and the rover's antenna height. What it leaves out:
+        the blockage's bimodality, the null, the noise floor's censoring, saturation."""
+        return {"exponent": self.draw.exponent, "sigma_s_db": self.shadowing_std_db(el_deg),
+                "corr_m": self.shadowing_corr_m, "sigma_w_db": float(self.params["fast_fading"]["std_db"]),
+                "tx_h": self.rover_h}
+
     def mean_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """Ec/N0 (dB) without shadowing or fast fading: path loss, patterns, ground reflection, heading."""
         hd, d3, _ = self.geometry(e, n, alt)
