@@ -226,6 +226,7 @@ class PnSounder:
         if self.track is not None:
             self.track.delay = (self.track.delay - samples) % self.L
         self.last_delay = (self.last_delay - samples) % self.L
+        self._pending = [(cfo, (tau - samples) % self.L) for cfo, tau in self._pending]
 
     # ------------------------------------------------------------------ public processing
     def process(self, samples: np.ndarray, start_time: float = 0.0) -> list[dict]:
