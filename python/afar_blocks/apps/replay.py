@@ -22,7 +22,7 @@ import importlib.util
 import sys
 import time
 
-from ..core.recording import RecordingError, is_sigmf, open_recording
+from ..core.recording import RecordingError, is_sigmf
 
 PROG = "afar_replay"
 
