@@ -1,0 +1,120 @@
+"""Physics of the received pilot power that the radio map's default preset builds on.
+
+The mean reading at a drone position, for a transmitter at ground level (antenna ``tx_h_m`` above ground), is
+
+    m = P0 - 10 n log10(d) + a * g(elevation)
+
+with ``d`` the 3-D distance, ``elevation`` the angle of the drone above the transmitter's horizon and ``g`` the
+elevation pattern of the antennas (0 dB at its peak near 40 degrees, a null straight overhead). ``P0`` (the
+uncalibrated offset), ``n`` (the path-loss exponent) and the transmitter position are unknowns; ``g`` is a
+physical constant of the AFAR hardware, fitted once across the four testbed flights (see
+``bench/calibrate_radio_map.py``, which reproduces :data:`AFAR_PATTERN_DB`).
+
+What the records showed (bench/calibrate_radio_map.py; the four testbed flights, transmitter at its known
+position, the default filter's 1-s samples):
+- the pattern, relative to 40 degrees: 0 dB over 30..50 degrees, -4.2 dB at 60, -6.6 dB at 70 and -10.6 dB
+  straight overhead (the null that puts the strongest reading on a ring of radius ~h around the transmitter,
+  not over it); below 20 degrees it falls too (-7.8 dB at 10 degrees: ground clutter around the rover at
+  grazing angles; few samples lie below 10 degrees, so that end is the least certain). Refitted with each
+  flight left out, the part above 40 degrees moves by at most 3 dB;
+- the shadowing about that mean: exponential in distance, 8.9 dB over 37 m by maximum likelihood, plus 3.6 dB
+  that decorrelates within one sample (a single exponential gives 8.8 dB over 17 m + 2.3 dB white);
+- the path-loss exponent per flight 2.3..3.9 with that pattern: an unknown per flight, with a prior.
+
+Everything here is vectorised: candidates x drone positions arrays, no Python loop over either.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Elevation knots (degrees) and the AFAR pattern (dB, 0 at 40 degrees), fitted jointly on the four testbed
+# flights by bench/calibrate_radio_map.py (per-flight P0 and exponent, shared pattern, correlated shadowing).
+AFAR_PATTERN_KNOTS_DEG = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0)
+AFAR_PATTERN_DB = (-14.75, -7.78, -1.69, 0.47, 0.0, -0.99, -4.15, -6.61, -8.71, -10.56)
+
+
+def dipole_db(el_rad):
+    """Power pattern (dB) of a vertical half-wave dipole versus elevation: 0 at the horizon, a null overhead."""
+    el = np.asarray(el_rad, float)
+    c = np.maximum(np.cos(el), 1e-9)
+    return 20.0 * np.log10(np.maximum(np.cos(0.5 * np.pi * np.sin(el)) / c, 1e-9))
+
+
+@dataclass(frozen=True)
+class ElevationPattern:
+    """A piecewise-linear elevation pattern in dB (knots in degrees, 0..90), evaluated on radians."""
+
+    knots_deg: tuple = AFAR_PATTERN_KNOTS_DEG
+    gain_db: tuple = AFAR_PATTERN_DB
+
+    def __post_init__(self):
+        k = np.asarray(self.knots_deg, float)
+        g = np.asarray(self.gain_db, float)
+        if k.ndim != 1 or k.size < 2 or k.size != g.size:
+            raise ValueError("pattern needs as many gains as knots (at least two)")
+        if np.any(np.diff(k) <= 0) or k[0] < 0 or k[-1] > 90:
+            raise ValueError("pattern knots must increase within 0..90 degrees")
+        if not np.all(np.isfinite(g)):
+            raise ValueError("pattern gains must be finite")
+
+    def __call__(self, el_rad):
+        return np.interp(np.degrees(el_rad), self.knots_deg, self.gain_db)
+
+    @property
+    def null_depth_db(self) -> float:
+        """How far the pattern overhead lies below its peak."""
+        return float(max(self.gain_db) - self.gain_db[-1])
+
+    def as_dict(self) -> dict:
+        return {"knots_deg": list(self.knots_deg), "gain_db": list(self.gain_db)}
+
+    @classmethod
+    def from_config(cls, cfg) -> "ElevationPattern":
+        """From None (AFAR), "afar", "none" (flat), "dipole", or a dict with knots_deg and gain_db."""
+        if cfg is None or cfg == "afar":
+            return cls()
+        if cfg == "none":
+            return cls((0.0, 90.0), (0.0, 0.0))
+        if cfg == "dipole":
+            k = np.arange(0.0, 90.1, 2.5)
+            return cls(tuple(k), tuple(np.maximum(dipole_db(np.radians(k)), -40.0)))
+        if isinstance(cfg, ElevationPattern):
+            return cfg
+        if isinstance(cfg, dict):
+            return cls(tuple(float(v) for v in cfg["knots_deg"]), tuple(float(v) for v in cfg["gain_db"]))
+        raise ValueError(f"unknown elevation pattern {cfg!r}: give 'afar', 'none', 'dipole' or knots/gains")
+
+
+AFAR_PATTERN = ElevationPattern()
+
+
+def geometry(cand_e, cand_n, e, n, h, tx_h_m: float = 1.0):
+    """Horizontal distance, 3-D distance and elevation (radians) between every candidate transmitter position
+    (arrays of C) and every drone position (arrays of N): three C x N arrays. The drone is ``h`` metres above
+    the ground the transmitter stands on; its antenna is ``tx_h_m`` up."""
+    ce = np.asarray(cand_e, float).reshape(-1, 1)
+    cn = np.asarray(cand_n, float).reshape(-1, 1)
+    e = np.asarray(e, float).reshape(1, -1)
+    n = np.asarray(n, float).reshape(1, -1)
+    dz = np.maximum(np.asarray(h, float).reshape(1, -1) - tx_h_m, 0.5)
+    dh = np.hypot(e - ce, n - cn)
+    d = np.hypot(dh, dz)
+    el = np.arctan2(dz, dh)
+    return dh, d, el
+
+
+def features(cand_e, cand_n, e, n, h, pattern=AFAR_PATTERN, tx_h_m: float = 1.0):
+    """The two candidate-dependent regressors of the mean: u = -10 log10(d) (its coefficient is the exponent
+    n) and g = pattern(elevation) (its coefficient is the pattern amplitude a). C x N arrays each."""
+    _, d, el = geometry(cand_e, cand_n, e, n, h, tx_h_m)
+    return -10.0 * np.log10(d), pattern(el)
+
+
+def exp_corr(pa, pb, corr_m: float):
+    """Exponential correlation exp(-|pa - pb| / corr_m) between rows of two (k, 3) arrays of ENU positions."""
+    pa = np.atleast_2d(np.asarray(pa, float))
+    pb = np.atleast_2d(np.asarray(pb, float))
+    d2 = (np.sum(pa * pa, 1)[:, None] + np.sum(pb * pb, 1)[None, :] - 2.0 * pa @ pb.T)
+    return np.exp(-np.sqrt(np.maximum(d2, 0.0)) / corr_m)

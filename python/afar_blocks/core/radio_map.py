@@ -1,0 +1,832 @@
+"""Radio maps and the rover estimate: the published GP ("paper" preset) and ours ("default").
+
+Both take the sample dicts of :mod:`.sample_filter` one at a time (:meth:`add_sample`), give the rover estimate
+at any moment (:meth:`estimate`: lat, lon, sigma_m, always, even with no sample) and the power map on the drone
+box for the planner (:meth:`predict`). Make one with :func:`make_radio_map` (preset name + dict of overrides).
+
+Paper preset (:class:`PaperRadioMap`), as the team flew it (DESIGN.md): scikit-learn's GaussianProcessRegressor
+with kernel ``C(1) * RBF(0.00276, (0.001, 0.004)) + WhiteKernel(0.33)`` on (lat, lon) in degrees, the readings
+offset by +50 dB (a constant mean of -50 dB), hyperparameters by L-BFGS-B with restarts, refitted at every
+accepted sample; two 50 x 50 grids (drone box, rover box); the estimate is the argmax of mu - 2 sigma over the
+rover grid, refined on a 10 x 10 grid of 1e-5 degrees around it.
+
+Default preset (:class:`PhysicsRadioMap`): the posterior of the transmitter position itself.
+
+- Mean: ``P0 - 10 n log10(d) + a g(elevation)`` (:mod:`.pathloss`); P0 has a flat prior, the exponent n a
+  Gaussian prior truncated to a physical range, the pattern amplitude a is fixed (or free with a prior).
+- Shadowing: a Gaussian process over the drone positions, exponential covariance ``sig_s^2 exp(-r / corr_m)``,
+  plus ``sig_e^2`` white (what one sample's fast fading leaves).
+- For every candidate position c on a fine grid over the rover box (``grid_m``, 2.5 m by default: 115 x 113
+  candidates) the linear coefficients are integrated out exactly, giving the marginal likelihood of c.
+- Censored samples (pilot lost: an upper bound) and saturated ones (a lower bound) enter as probit terms
+  ``log((1 - eps) Phi(z) + eps)`` at each candidate's posterior coefficients, with the shadowing's marginal
+  spread and a weight 1 / (number of correlated bounds around) so that a long censored leg counts as the few
+  independent facts it holds; ``eps`` is the chance of a loss that distance does not explain (a deep fade).
+- The estimate is the posterior mean over the credible peak (candidates within ``hpd_nats`` of the maximum);
+  ``sigma_m`` is the root-mean-square distance of the whole posterior from it. It may lie outside the drone box.
+
+Online: the shadowing covariance K depends only on the drone positions, so its Cholesky factor L grows by one
+row per sample, and the whitened regressors ``L^-1 u_c``, ``L^-1 g_c`` of every candidate gain one row in
+O(n C); the per-candidate sufficient statistics are updated by rank-one additions. A new sample therefore
+updates the posterior without refitting; the hyperparameters (sig_s, corr_m, sig_e) are refitted by type-II
+maximum likelihood at the current estimate, warm-started, with a log-normal prior around the configured
+values, and the state is rebuilt from the samples (``refit_hyper``; the block runs it in its own thread and
+swaps the result in, :class:`BackgroundRefit`).
+"""
+from __future__ import annotations
+
+import math
+import threading
+import warnings
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.optimize as sopt
+from scipy.special import log_ndtr, ndtr
+
+from .field import AFAR_FIELD, Box, Field
+from .pathloss import ElevationPattern, features
+
+# ---------------------------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Every parameter of both radio maps (each preset reads its own); see :func:`map_config`."""
+
+    preset: str = "default"
+    # grids
+    grid_m: float = 2.5            # candidate transmitter positions over the rover box (default preset)
+    view_n: int = 50               # n x n power-map grids on the drone box and the rover box (both presets)
+    # default preset: model
+    pattern: object = "afar"       # "afar", "none", "dipole" or {"knots_deg": [...], "gain_db": [...]}
+    tx_h_m: float = 1.5
+    sig_s_db: float = 5.0
+    corr_m: float = 60.0
+    sig_e_db: float = 4.0
+    p0_sd_db: float = 1000.0       # effectively flat
+    n0: float = 2.5
+    n_sd: float = 1.0
+    n_lim: tuple = (1.5, 6.0)
+    a0: float = 1.0
+    a_sd: float = 0.0              # 0: the pattern amplitude is fixed at a0
+    a_lim: tuple = (0.0, 4.0)
+    censor_eps: float = 0.1
+    hpd_nats: float = 3.0
+    active_nats: float = 30.0
+    refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
+    refit_every: int = 60
+    refit_params: str = "scale"    # "scale": one factor on sig_s and sig_e (corr_m kept); "all": the three
+    hyper_prior_sd: float = 0.3    # log-normal prior sd around sig_s_db, corr_m, sig_e_db
+    # paper preset
+    offset_db: float = 50.0
+    restarts: int = 5
+    rbf_length_deg: float = 0.00276
+    rbf_bounds_deg: tuple = (0.001, 0.004)
+    white_level: float = 0.33
+    refine_step_deg: float = 1e-5
+    refine_n: int = 10
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("grid_m", "sig_s_db", "corr_m", "sig_e_db", "p0_sd_db", "hpd_nats", "active_nats",
+                     "refine_step_deg"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"radio map {name} must be a positive number, got {v!r}")
+        if self.view_n < 2 or self.refine_n < 1:
+            raise ValueError("view_n must be at least 2 and refine_n at least 1")
+        if not 0 <= self.censor_eps < 1:
+            raise ValueError("censor_eps must be in [0, 1)")
+        if self.n_sd <= 0:
+            raise ValueError("n_sd must be positive")
+        if self.a_sd < 0:
+            raise ValueError("a_sd must be >= 0")
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        if isinstance(d["pattern"], ElevationPattern):
+            d["pattern"] = d["pattern"].as_dict()
+        return d
+
+
+MAP_PRESETS = {"default": {"preset": "default"}, "paper": {"preset": "paper"}}
+
+
+def map_config(preset: str = "default", overrides: dict | None = None) -> MapConfig:
+    if preset not in MAP_PRESETS:
+        raise ValueError(f"unknown radio map preset {preset!r} (have {', '.join(MAP_PRESETS)})")
+    cfg = dict(MAP_PRESETS[preset])
+    if overrides:
+        known = {f.name for f in fields(MapConfig)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise ValueError(f"unknown radio map option(s): {', '.join(bad)}")
+        cfg.update({k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()})
+    return MapConfig(**cfg)
+
+
+def make_radio_map(preset: str = "default", overrides: dict | None = None, field: Field = AFAR_FIELD):
+    """A radio map of the preset ("paper" or "default") with any option overridden."""
+    cfg = map_config(preset, overrides)
+    return PaperRadioMap(cfg, field) if cfg.preset == "paper" else PhysicsRadioMap(cfg, field)
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+def _sample_ok(s: dict) -> bool:
+    return bool(s.get("accepted")) and all(math.isfinite(float(s.get(k, math.nan))) for k in ("lat", "lon", "alt_m"))
+
+
+def _box_grid_enu(box: Box, frame, step_m: float):
+    """A regular ENU grid over a box (nodes every step_m from its south-west corner, covering it)."""
+    e0, n0 = frame.to_en(box.lat_min, box.lon_min)
+    e1, n1 = frame.to_en(box.lat_max, box.lon_max)
+    ge = np.arange(float(e0), float(e1) + 1e-6, step_m)
+    gn = np.arange(float(n0), float(n1) + 1e-6, step_m)
+    E, N = np.meshgrid(ge, gn)
+    return E, N
+
+
+class _Rows:
+    """A growable (rows x cols) float64 matrix; rows appended one at a time (amortised)."""
+
+    def __init__(self, cols: int, cap: int = 256):
+        self.a = np.empty((cap, cols))
+        self.n = 0
+
+    def append(self, row):
+        if self.n == self.a.shape[0]:
+            new = np.empty((2 * self.a.shape[0], self.a.shape[1]))
+            new[: self.n] = self.a[: self.n]
+            self.a = new
+        self.a[self.n] = row
+        self.n += 1
+
+    @property
+    def v(self):
+        return self.a[: self.n]
+
+
+class _Lower:
+    """A growable lower-triangular Cholesky factor."""
+
+    def __init__(self, cap: int = 256):
+        self.a = np.zeros((cap, cap))
+        self.n = 0
+
+    def append(self, l, d):
+        if self.n == self.a.shape[0]:
+            new = np.zeros((2 * self.n, 2 * self.n))
+            new[: self.n, : self.n] = self.a[: self.n, : self.n]
+            self.a = new
+        self.a[self.n, : self.n] = l
+        self.a[self.n, self.n] = d
+        self.n += 1
+
+    @property
+    def v(self):
+        return self.a[: self.n, : self.n]
+
+
+# ---------------------------------------------------------------------------------------------- default preset
+
+class PhysicsRadioMap:
+    """The default preset: the posterior of the transmitter position under a physical mean and correlated
+    shadowing (module docstring). Not thread-safe by itself; see :class:`BackgroundRefit` for the block."""
+
+    preset = "default"
+
+    def __init__(self, config: MapConfig | None = None, field: Field = AFAR_FIELD, *, _hyper=None):
+        self.cfg = config or MapConfig()
+        self.field = field
+        self.frame = field.frame
+        self.pattern = ElevationPattern.from_config(self.cfg.pattern)
+        self.hyper = dict(sig_s_db=self.cfg.sig_s_db, corr_m=self.cfg.corr_m, sig_e_db=self.cfg.sig_e_db)
+        if _hyper:
+            self.hyper.update(_hyper)
+        E, N = _box_grid_enu(field.rover_box, self.frame, self.cfg.grid_m)
+        self.grid_shape = E.shape
+        self.cand_e, self.cand_n = E.ravel(), N.ravel()
+        self.cand_lat, self.cand_lon = self.frame.to_latlon(self.cand_e, self.cand_n)
+        C = self.cand_e.size
+        # power-map grids (lat/lon n x n on each box, as the paper's)
+        self.views = {}
+        for name, box in (("drone", field.drone_box), ("rover", field.rover_box)):
+            la, lo = box.grid(self.cfg.view_n)
+            ve, vn = self.frame.to_en(la.ravel(), lo.ravel())
+            self.views[name] = dict(lat=la, lon=lo, e=np.asarray(ve), n=np.asarray(vn))
+        # prior precision and means of (P0, n, a); which are free
+        self._free = np.array([True, True, self.cfg.a_sd > 0])
+        self._m = np.array([0.0, self.cfg.n0, self.cfg.a0])
+        sds = np.array([self.cfg.p0_sd_db, self.cfg.n_sd, max(self.cfg.a_sd, 1.0)])
+        self._lam = 1.0 / sds**2
+        self._reset_state(C)
+        self.samples: list[dict] = []
+        self.n_added = 0
+        self._cache = None
+
+    # ------------------------------------------------------------------ state
+    def _reset_state(self, C):
+        self._P = _Rows(3)
+        self._y = []
+        self._L = _Lower()
+        self._Ut = _Rows(C)
+        self._Gt = _Rows(C)
+        self._ot = []
+        self._yt = []
+        self._Wv = {k: _Rows(v["e"].size) for k, v in self.views.items()}
+        self._w2 = {k: np.zeros(v["e"].size) for k, v in self.views.items()}
+        z = np.zeros(C)
+        self._st = dict(oo=0.0, yo=0.0, yy=0.0, ou=z.copy(), og=z.copy(), uu=z.copy(), ug=z.copy(), gg=z.copy(),
+                        yu=z.copy(), yg=z.copy())
+        # bounds (censored: sign +1, upper bound; saturated: sign -1, lower bound)
+        self._B = _Rows(3)
+        self._Bv = []
+        self._Bs = []
+        self._Bu = _Rows(C)
+        self._Bg = _Rows(C)
+        self._Bw = np.zeros(0)
+
+    @property
+    def n_measured(self) -> int:
+        return self._L.n
+
+    @property
+    def n_bounds(self) -> int:
+        return self._B.n
+
+    def _kern(self, pa, pb):
+        h = self.hyper
+        pa = np.atleast_2d(pa)
+        pb = np.atleast_2d(pb)
+        d = np.sqrt(np.maximum(((pa[:, None, :] - pb[None, :, :]) ** 2).sum(-1), 0.0))
+        return h["sig_s_db"] ** 2 * np.exp(-d / h["corr_m"])
+
+    def _enu(self, s):
+        e, n = self.frame.to_en(float(s["lat"]), float(s["lon"]))
+        return np.array([float(e), float(n), float(s["alt_m"])])
+
+    def add_sample(self, s: dict) -> bool:
+        """Take one sample (any dict from the filter); returns True if it changed the posterior."""
+        if not _sample_ok(s):
+            return False
+        kind = s.get("kind", "measured")
+        if kind in ("censored", "saturated"):
+            bound = float(s.get("bound_db", math.nan))
+            if not math.isfinite(bound):
+                return False
+            self._add_bound(self._enu(s), bound, +1.0 if kind == "censored" else -1.0)
+        else:
+            y = float(s["power_db"])
+            if not math.isfinite(y):
+                return False
+            self._add_measured(self._enu(s), y)
+        self.samples.append(dict(s))
+        self.n_added += 1
+        self._cache = None
+        return True
+
+    def _add_measured(self, p, y):
+        h = self.hyper
+        n = self._L.n
+        u, g = features(self.cand_e, self.cand_n, [p[0]], [p[1]], [p[2]], self.pattern, self.cfg.tx_h_m)
+        u, g = u[:, 0], g[:, 0]
+        kpp = h["sig_s_db"] ** 2 + h["sig_e_db"] ** 2
+        if n:
+            k = self._kern(self._P.v, p[None])[:, 0]
+            l = sla.solve_triangular(self._L.v, k, lower=True, check_finite=False)
+            d2 = kpp - l @ l
+            d = math.sqrt(max(d2, 1e-9 * kpp))
+            ut = (u - l @ self._Ut.v) / d
+            gt = (g - l @ self._Gt.v) / d
+            ot = (1.0 - l @ np.asarray(self._ot)) / d
+            yt = (y - l @ np.asarray(self._yt)) / d
+        else:
+            l = np.zeros(0)
+            d = math.sqrt(kpp)
+            ut, gt, ot, yt = u / d, g / d, 1.0 / d, y / d
+        for name, v in self.views.items():
+            kv = self._kern(np.c_[v["e"], v["n"], np.full(v["e"].size, p[2])], p[None])[:, 0]
+            wv = (kv - l @ self._Wv[name].v) / d if n else kv / d
+            self._Wv[name].append(wv)
+            self._w2[name] += wv * wv
+        self._L.append(l, d)
+        self._P.append(p)
+        self._y.append(y)
+        self._Ut.append(ut)
+        self._Gt.append(gt)
+        self._ot.append(ot)
+        self._yt.append(yt)
+        st = self._st
+        st["oo"] += ot * ot
+        st["yo"] += yt * ot
+        st["yy"] += yt * yt
+        st["ou"] += ot * ut
+        st["og"] += ot * gt
+        st["uu"] += ut * ut
+        st["ug"] += ut * gt
+        st["gg"] += gt * gt
+        st["yu"] += yt * ut
+        st["yg"] += yt * gt
+
+    def _add_bound(self, p, bound, sign):
+        u, g = features(self.cand_e, self.cand_n, [p[0]], [p[1]], [p[2]], self.pattern, self.cfg.tx_h_m)
+        self._B.append(p)
+        self._Bv.append(bound)
+        self._Bs.append(sign)
+        self._Bu.append(u[:, 0])
+        self._Bg.append(g[:, 0])
+        B = self._B.v
+        R = np.exp(-np.sqrt(np.maximum(((B[:, None, :] - B[None, :, :]) ** 2).sum(-1), 0.0)) / self.hyper["corr_m"])
+        self._Bw = 1.0 / R.sum(1)
+
+    # ------------------------------------------------------------------ posterior
+    def _linear_posterior(self):
+        """Per candidate: Gaussian-part log marginal likelihood, posterior mean and variances of (P0, n, a)."""
+        st = self._st
+        C = self.cand_e.size
+        m0, m1, m2 = self._m
+        oo = np.full(C, st["oo"])
+        S = np.empty((C, 3, 3))
+        S[:, 0, 0] = oo
+        S[:, 0, 1] = S[:, 1, 0] = st["ou"]
+        S[:, 0, 2] = S[:, 2, 0] = st["og"]
+        S[:, 1, 1] = st["uu"]
+        S[:, 1, 2] = S[:, 2, 1] = st["ug"]
+        S[:, 2, 2] = st["gg"]
+        bx = np.empty((C, 3))
+        bx[:, 0] = st["yo"]
+        bx[:, 1] = st["yu"]
+        bx[:, 2] = st["yg"]
+        mvec = self._m
+        # residual r = y - X m; b = X^T K^-1 r, rr = r^T K^-1 r
+        b = bx - S @ mvec
+        rr = (st["yy"] - 2.0 * (bx @ mvec) + np.einsum("i,cij,j->c", mvec, S, mvec))
+        free = np.flatnonzero(self._free)
+        A = S[:, free][:, :, free] + np.diag(self._lam[free])
+        bf = b[:, free]
+        Lc = np.linalg.cholesky(A)
+        z = np.linalg.solve(Lc, bf[..., None])[..., 0]
+        ll = -0.5 * (rr - (z * z).sum(1)) - np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(1)
+        Ainv = np.linalg.inv(A)
+        delta = (Ainv @ bf[..., None])[..., 0]
+        beta = np.tile(mvec, (C, 1))
+        beta[:, free] += delta
+        cov = np.zeros((C, 3, 3))
+        cov[np.ix_(np.arange(C), free, free)] = Ainv
+        var = np.diagonal(cov, axis1=1, axis2=2)
+        # truncated priors: log P(coefficient within its limits | data, c)
+        for j, lim in ((1, self.cfg.n_lim), (2, self.cfg.a_lim)):
+            if not self._free[j] or lim is None:
+                continue
+            sd = np.sqrt(var[:, j])
+            p = ndtr((lim[1] - beta[:, j]) / sd) - ndtr((lim[0] - beta[:, j]) / sd)
+            ll = ll + np.log(np.maximum(p, 1e-300))
+        return ll, beta, cov
+
+    def _bound_terms(self, beta, idx):
+        """Sum over bounded samples of the weighted probit log-likelihood, for candidates idx."""
+        if self._B.n == 0:
+            return np.zeros(idx.size)
+        U = self._Bu.v[:, idx]
+        G = self._Bg.v[:, idx]
+        mu = beta[idx, 0][None, :] + beta[idx, 1][None, :] * U + beta[idx, 2][None, :] * G
+        s = math.hypot(self.hyper["sig_s_db"], self.hyper["sig_e_db"])
+        sign = np.asarray(self._Bs)[:, None]
+        zz = sign * (np.asarray(self._Bv)[:, None] - mu) / s
+        lz = log_ndtr(zz)
+        eps = self.cfg.censor_eps
+        if eps > 0:
+            lz = np.logaddexp(math.log1p(-eps) + lz, math.log(eps))
+        return (self._Bw[:, None] * lz).sum(0)
+
+    def log_posterior(self):
+        """(log posterior over the candidates up to a constant, posterior coefficients (C x 3))."""
+        if self._cache is not None:
+            return self._cache
+        C = self.cand_e.size
+        if self._L.n == 0:
+            ll = np.zeros(C)
+            beta = np.tile(self._m, (C, 1))
+            self._cov = np.zeros((C, 3, 3))
+            self._cov[:, 0, 0] = self.cfg.p0_sd_db ** 2
+            self._cov[:, 1, 1] = self.cfg.n_sd ** 2
+            self._cov[:, 2, 2] = self.cfg.a_sd ** 2
+            self._cache = (ll, beta)
+            return self._cache
+        llg, beta, self._cov = self._linear_posterior()
+        ll = llg.copy()
+        if self._B.n:
+            top = llg.max()
+            idx = np.flatnonzero(llg >= top - self.cfg.active_nats)
+            lb = self._bound_terms(beta, idx)
+            ll[idx] = llg[idx] + lb
+            if (ll[idx].max() < top - self.cfg.active_nats + 10.0) and idx.size < C:
+                idx = np.arange(C)
+                ll = llg + self._bound_terms(beta, idx)
+        self._cache = (ll, beta)
+        return self._cache
+
+    def posterior(self) -> np.ndarray:
+        """Posterior probabilities of the candidate positions (sum 1), shaped like the candidate grid."""
+        ll, _ = self.log_posterior()
+        w = np.exp(ll - ll.max())
+        return (w / w.sum()).reshape(self.grid_shape)
+
+    def estimate(self) -> dict:
+        """The rover estimate: lat, lon, sigma_m (and e_m, n_m, the MAP, the posterior coefficients)."""
+        ll, beta = self.log_posterior()
+        w = np.exp(ll - ll.max())
+        w /= w.sum()
+        top = ll >= ll.max() - self.cfg.hpd_nats
+        wt = w * top
+        wt /= wt.sum()
+        e = float(wt @ self.cand_e)
+        n = float(wt @ self.cand_n)
+        sig = float(math.sqrt(w @ ((self.cand_e - e) ** 2 + (self.cand_n - n) ** 2)))
+        k = int(np.argmax(ll))
+        lat, lon = self.frame.to_latlon(e, n)
+        return {"lat": float(lat), "lon": float(lon), "sigma_m": sig, "e_m": e, "n_m": n,
+                "map_lat": float(self.cand_lat[k]), "map_lon": float(self.cand_lon[k]),
+                "p0_db": float(beta[k, 0]), "exponent": float(beta[k, 1]), "pattern_amp": float(beta[k, 2]),
+                "n_measured": self._L.n, "n_bounds": self._B.n, "preset": self.preset}
+
+    def particles(self, k: int = 200):
+        """The k most probable candidates: dict of e, n, weight (renormalised), beta (k x 3), index."""
+        ll, beta = self.log_posterior()
+        k = min(k, ll.size)
+        if ll.max() - ll.min() < 1e-12:      # flat (no sample yet): spread the particles over the box
+            idx = np.linspace(0, ll.size - 1, k).round().astype(np.int64)
+        else:
+            idx = np.argpartition(-ll, k - 1)[:k]
+        w = np.exp(ll[idx] - ll[idx].max())
+        return {"e": self.cand_e[idx], "n": self.cand_n[idx], "w": w / w.sum(), "beta": beta[idx],
+                "cov": self._cov[idx], "idx": idx}
+
+    def _whitened_residual(self, c, beta_c):
+        yt = np.asarray(self._yt)
+        ot = np.asarray(self._ot)
+        return yt - beta_c[0] * ot - beta_c[1] * self._Ut.v[:, c] - beta_c[2] * self._Gt.v[:, c]
+
+    def predict(self, view: str = "drone", alt_m: float | None = None):
+        """Power map (mu, sigma) on the n x n lat/lon grid of a box ("drone" or "rover"): the physical mean at
+        the most probable transmitter plus the shadowing kriged from the samples. With no measured sample,
+        mu is NaN and sigma the prior spread."""
+        v = self.views[view]
+        shape = v["lat"].shape
+        h = self.hyper
+        if self._L.n == 0:
+            return np.full(shape, np.nan), np.full(shape, math.hypot(h["sig_s_db"], h["sig_e_db"]))
+        ll, beta = self.log_posterior()
+        c = int(np.argmax(ll))
+        alt = float(np.median(self._P.v[:, 2])) if alt_m is None else float(alt_m)
+        u, g = features([self.cand_e[c]], [self.cand_n[c]], v["e"], v["n"], np.full(v["e"].size, alt),
+                        self.pattern, self.cfg.tx_h_m)
+        mean = beta[c, 0] + beta[c, 1] * u[0] + beta[c, 2] * g[0]
+        rt = self._whitened_residual(c, beta[c])
+        mu = mean + self._Wv[view].v.T @ rt
+        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view], 0.0) + h["sig_e_db"] ** 2
+        return mu.reshape(shape), np.sqrt(var).reshape(shape)
+
+    def predict_particles(self, pe, pn, alt_m, parts):
+        """Predicted sample power at points (pe, pn) for each particle: (k x T) means and the (T,) predictive
+        variance (shadowing not yet explained by the samples + white). Used by the planner."""
+        pe = np.asarray(pe, float)
+        pn = np.asarray(pn, float)
+        h = self.hyper
+        u, g = features(parts["e"], parts["n"], pe, pn, np.full(pe.size, alt_m), self.pattern, self.cfg.tx_h_m)
+        b = parts["beta"]
+        mean = b[:, :1] + b[:, 1:2] * u + b[:, 2:3] * g
+        if self._L.n == 0:
+            return mean, np.full(pe.size, h["sig_s_db"] ** 2 + h["sig_e_db"] ** 2)
+        P = self._P.v
+        kx = self._kern(np.c_[pe, pn, np.full(pe.size, alt_m)], P)            # T x n
+        W = sla.solve_triangular(self._L.v, kx.T, lower=True, check_finite=False)   # n x T
+        Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
+              - self._Ut.v[:, parts["idx"]] * b[:, 1][None, :] - self._Gt.v[:, parts["idx"]] * b[:, 2][None, :])
+        mean = mean + (W.T @ Rt).T
+        var = np.maximum(h["sig_s_db"] ** 2 - (W * W).sum(0), 0.0) + h["sig_e_db"] ** 2
+        return mean, var
+
+    def predict_particles_view(self, view, alt_m, parts):
+        """As :meth:`predict_particles` on the nodes of a view grid ("drone"), using the kriging weights the map
+        keeps up to date (O(n x nodes x particles), no solve). Returns (k x T) means, (k x T) variances of each
+        particle's prediction (its coefficients' uncertainty included) and the (T,) shadowing + white
+        variance."""
+        v = self.views[view]
+        h = self.hyper
+        u, g = features(parts["e"], parts["n"], v["e"], v["n"], np.full(v["e"].size, alt_m), self.pattern,
+                        self.cfg.tx_h_m)
+        b = parts["beta"]
+        mean = b[:, :1] + b[:, 1:2] * u + b[:, 2:3] * g
+        cov = parts["cov"]
+        # phi^T Sigma phi with phi = (1, u, g)
+        coef_var = (cov[:, 0, 0][:, None] + cov[:, 1, 1][:, None] * u * u + cov[:, 2, 2][:, None] * g * g
+                    + 2 * cov[:, 0, 1][:, None] * u + 2 * cov[:, 0, 2][:, None] * g + 2 * cov[:, 1, 2][:, None] * u * g)
+        if self._L.n == 0:
+            return mean, np.maximum(coef_var, 0.0), np.full(v["e"].size, h["sig_s_db"] ** 2 + h["sig_e_db"] ** 2)
+        idx = parts["idx"]
+        Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
+              - self._Ut.v[:, idx] * b[:, 1][None, :] - self._Gt.v[:, idx] * b[:, 2][None, :])
+        mean = mean + Rt.T @ self._Wv[view].v
+        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view], 0.0) + h["sig_e_db"] ** 2
+        return mean, np.maximum(coef_var, 0.0), var
+
+    # ------------------------------------------------------------------ hyperparameters
+    def hyper_data(self):
+        """What a hyperparameter fit needs, copied (safe to use from another thread)."""
+        if self._L.n < 10:
+            return None
+        ll, beta = self.log_posterior()
+        c = int(np.argmax(ll))
+        P = self._P.v.copy()
+        u, g = features([self.cand_e[c]], [self.cand_n[c]], P[:, 0], P[:, 1], P[:, 2], self.pattern,
+                        self.cfg.tx_h_m)
+        return dict(P=P, y=np.asarray(self._y, float).copy(), u=u[0], g=g[0], n_added=self.n_added)
+
+    def fit_hyper(self, data) -> dict:
+        """Type-II maximum likelihood of (sig_s, corr_m, sig_e) at the current estimate, with a log-normal
+        prior around the configured values, warm-started at the current ones (L-BFGS-B, a few dozen Cholesky
+        factorisations of n x n)."""
+        if data is None:
+            return dict(self.hyper)
+        cfg = self.cfg
+        P, y = data["P"], data["y"]
+        X = np.c_[np.ones(y.size), data["u"], data["g"]]
+        free = np.flatnonzero(self._free)
+        r0 = y - X @ self._m
+        Xf = X[:, free]
+        lam = np.diag(self._lam[free])
+        D = np.sqrt(np.maximum(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1), 0.0))
+        prior_mu = np.log([cfg.sig_s_db, cfg.corr_m, cfg.sig_e_db])
+        eye = np.eye(y.size)
+
+        def nll(th):
+            s, l, e = np.exp(th)
+            K = s * s * np.exp(-D / l) + e * e * eye
+            try:
+                L = np.linalg.cholesky(K)
+            except np.linalg.LinAlgError:
+                return 1e12
+            Xt = sla.solve_triangular(L, Xf, lower=True, check_finite=False)
+            rt = sla.solve_triangular(L, r0, lower=True, check_finite=False)
+            A = Xt.T @ Xt + lam
+            bb = Xt.T @ rt
+            La = np.linalg.cholesky(A)
+            z = sla.solve_triangular(La, bb, lower=True)
+            val = 0.5 * (rt @ rt - z @ z) + np.log(np.diag(L)).sum() + np.log(np.diag(La)).sum()
+            return val + 0.5 * np.sum(((th - prior_mu) / cfg.hyper_prior_sd) ** 2)
+
+        cur = np.log([self.hyper["sig_s_db"], self.hyper["corr_m"], self.hyper["sig_e_db"]])
+        bounds = [(math.log(0.3), math.log(20.0)), (math.log(2.0), math.log(400.0)), (math.log(0.1), math.log(15.0))]
+        if cfg.refit_params == "scale":
+            # one log-scale k on both spreads: th = prior_mu + (k, 0, k)
+            def nll_k(k):
+                return nll(prior_mu + np.array([k[0], 0.0, k[0]]))
+            k0 = [float(cur[0] - prior_mu[0])]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = sopt.minimize(nll_k, k0, method="L-BFGS-B", bounds=[(-2.0, 2.0)], options=dict(maxiter=30))
+            th = prior_mu + np.array([res.x[0], 0.0, res.x[0]])
+        elif cfg.refit_params == "all":
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = sopt.minimize(nll, cur, method="L-BFGS-B", bounds=bounds, options=dict(maxiter=30))
+            th = res.x
+        else:
+            raise ValueError(f"refit_params must be 'scale' or 'all', got {cfg.refit_params!r}")
+        s, l, e = np.exp(th)
+        return dict(sig_s_db=float(s), corr_m=float(l), sig_e_db=float(e))
+
+    def rebuilt(self, hyper: dict, samples=None) -> "PhysicsRadioMap":
+        """A new map with these hyperparameters holding the same samples (batch build)."""
+        new = PhysicsRadioMap(self.cfg, self.field, _hyper=hyper)
+        new._batch_add(self.samples if samples is None else samples)
+        return new
+
+    def _batch_add(self, samples):
+        """Add many samples at once: one Cholesky and one triangular solve instead of n updates."""
+        used, meas, bounded = [], [], []
+        for s in samples:
+            if not _sample_ok(s):
+                continue
+            if s.get("kind", "measured") in ("censored", "saturated"):
+                if math.isfinite(float(s.get("bound_db", math.nan))):
+                    bounded.append(s)
+                    used.append(s)
+            elif math.isfinite(float(s["power_db"])):
+                meas.append(s)
+                used.append(s)
+        if meas:
+            P = np.array([self._enu(s) for s in meas])
+            y = np.array([float(s["power_db"]) for s in meas])
+            h = self.hyper
+            K = self._kern(P, P) + h["sig_e_db"] ** 2 * np.eye(y.size)
+            L = np.linalg.cholesky(K)
+            u, g = features(self.cand_e, self.cand_n, P[:, 0], P[:, 1], P[:, 2], self.pattern, self.cfg.tx_h_m)
+            Ut = sla.solve_triangular(L, u.T, lower=True, check_finite=False)
+            Gt = sla.solve_triangular(L, g.T, lower=True, check_finite=False)
+            ot = sla.solve_triangular(L, np.ones(y.size), lower=True, check_finite=False)
+            yt = sla.solve_triangular(L, y, lower=True, check_finite=False)
+            m = y.size
+            self._L = _Lower(cap=max(256, 2 * m))
+            self._L.a[:m, :m] = L
+            self._L.n = m
+            for rows, M in ((self._P, P), (self._Ut, Ut), (self._Gt, Gt)):
+                rows.a = np.empty((max(256, 2 * m), M.shape[1]))
+                rows.a[:m] = M
+                rows.n = m
+            self._ot, self._yt, self._y = list(ot), list(yt), list(y)
+            for name, v in self.views.items():
+                kv = self._kern_alt(P, v)   # view points at each sample's own altitude, as in _add_measured
+                W = sla.solve_triangular(L, kv, lower=True, check_finite=False)
+                rows = _Rows(v["e"].size, cap=max(256, 2 * m))
+                rows.a[:m] = W
+                rows.n = m
+                self._Wv[name] = rows
+                self._w2[name] = (W * W).sum(0)
+            st = self._st
+            st["oo"] = float(ot @ ot)
+            st["yo"] = float(yt @ ot)
+            st["yy"] = float(yt @ yt)
+            st["ou"] = ot @ Ut
+            st["og"] = ot @ Gt
+            st["uu"] = np.einsum("ij,ij->j", Ut, Ut)
+            st["ug"] = np.einsum("ij,ij->j", Ut, Gt)
+            st["gg"] = np.einsum("ij,ij->j", Gt, Gt)
+            st["yu"] = yt @ Ut
+            st["yg"] = yt @ Gt
+        for s in bounded:
+            self._add_bound(self._enu(s), float(s["bound_db"]), +1.0 if s["kind"] == "censored" else -1.0)
+        self.samples = [dict(s) for s in used]
+        self.n_added = len(self.samples)
+        self._cache = None
+
+    def _kern_alt(self, P, v):
+        """Kernel between samples P (n x 3) and view points at each sample's own altitude (n x T)."""
+        h = self.hyper
+        d = np.hypot(P[:, 0:1] - v["e"][None, :], P[:, 1:2] - v["n"][None, :])
+        return h["sig_s_db"] ** 2 * np.exp(-d / h["corr_m"])
+
+    def refit_hyper(self) -> "PhysicsRadioMap":
+        """Refit the hyperparameters and return the rebuilt map (synchronous; the block uses
+        :class:`BackgroundRefit`)."""
+        hyper = self.fit_hyper(self.hyper_data())
+        return self.rebuilt(hyper)
+
+    def status(self) -> dict:
+        return {"preset": self.preset, "n_measured": self._L.n, "n_bounds": self._B.n,
+                "candidates": int(self.cand_e.size), "grid_m": self.cfg.grid_m, **self.hyper}
+
+
+class BackgroundRefit:
+    """Runs the hyperparameter refit of a :class:`PhysicsRadioMap` in a thread without blocking updates.
+
+    ``holder`` is any object with a ``map`` attribute and a ``lock``; :meth:`start` snapshots the samples,
+    fits and rebuilds in the thread, then (under the lock, briefly) replays onto the new map the samples that
+    arrived meanwhile and swaps it in."""
+
+    def __init__(self, holder):
+        self.holder = holder
+        self._thread = None
+        self.n_done = 0
+        self.last_error = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self) -> bool:
+        if self.running:
+            return False
+        with self.holder.lock:
+            m = self.holder.map
+            if not isinstance(m, PhysicsRadioMap):
+                return False
+            data = m.hyper_data()
+            samples = list(m.samples)
+        self._thread = threading.Thread(target=self._run, args=(m, data, samples), daemon=True,
+                                        name="afar-map-refit")
+        self._thread.start()
+        return True
+
+    def _run(self, m, data, samples):
+        try:
+            hyper = m.fit_hyper(data)
+            new = m.rebuilt(hyper, samples)
+            with self.holder.lock:
+                cur = self.holder.map
+                for s in cur.samples[len(samples):]:
+                    new.add_sample(s)
+                self.holder.map = new
+            self.n_done += 1
+        except Exception as exc:  # keep the last good map
+            self.last_error = repr(exc)
+
+    def join(self, timeout=None):
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
+# ---------------------------------------------------------------------------------------------- paper preset
+
+class PaperRadioMap:
+    """The published GP (module docstring), with scikit-learn, refitted at every accepted sample."""
+
+    preset = "paper"
+
+    def __init__(self, config: MapConfig | None = None, field: Field = AFAR_FIELD):
+        from sklearn.gaussian_process import GaussianProcessRegressor  # noqa: F401  (import cost paid once)
+        self.cfg = config or map_config("paper")
+        self.field = field
+        self.frame = field.frame
+        self.views = {}
+        for name, box in (("drone", field.drone_box), ("rover", field.rover_box)):
+            la, lo = box.grid(self.cfg.view_n)
+            self.views[name] = dict(lat=la, lon=lo)
+        self.X = []
+        self.y = []
+        self.samples: list[dict] = []
+        self.gp = None
+        self.n_added = 0
+        self._pred = {}
+        self._rng = np.random.RandomState(self.cfg.seed)
+
+    @property
+    def n_measured(self) -> int:
+        return len(self.y)
+
+    def kernel(self):
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel as C, WhiteKernel
+        c = self.cfg
+        return C(1.0) * RBF(c.rbf_length_deg, tuple(c.rbf_bounds_deg)) + WhiteKernel(c.white_level)
+
+    def add_sample(self, s: dict) -> bool:
+        if not _sample_ok(s) or s.get("kind", "measured") not in ("measured", None) \
+                or not math.isfinite(float(s.get("power_db", math.nan))):
+            return False
+        self.X.append((float(s["lat"]), float(s["lon"])))
+        self.y.append(float(s["power_db"]) + self.cfg.offset_db)
+        self.samples.append(dict(s))
+        self.n_added += 1
+        self.refit()
+        return True
+
+    def refit(self):
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        self._pred = {}
+        if not self.y:
+            self.gp = None
+            return
+        gp = GaussianProcessRegressor(kernel=self.kernel(), normalize_y=False,
+                                      n_restarts_optimizer=self.cfg.restarts,
+                                      random_state=self._rng.randint(2**31 - 1))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # ConvergenceWarning at bounds, as the team would have seen
+            gp.fit(np.array(self.X), np.array(self.y))
+        self.gp = gp
+
+    def _predict_ll(self, lat, lon):
+        if self.gp is None:
+            return np.full(lat.shape, -self.cfg.offset_db), np.full(lat.shape, 1.0)
+        mu, sd = self.gp.predict(np.c_[lat.ravel(), lon.ravel()], return_std=True)
+        return (mu - self.cfg.offset_db).reshape(lat.shape), sd.reshape(lat.shape)
+
+    def predict(self, view: str = "drone", alt_m=None):
+        if view not in self._pred:
+            v = self.views[view]
+            self._pred[view] = self._predict_ll(v["lat"], v["lon"])
+        return self._pred[view]
+
+    def estimate(self) -> dict:
+        """argmax of mu - 2 sigma over the rover grid, refined on a 10 x 10 grid of 1e-5 degrees around it.
+        With no accepted sample: the rover box centre, with the box's spread as sigma_m."""
+        box = self.field.rover_box
+        if self.gp is None:
+            lat, lon = box.centre
+            w, h = box.size_m()
+            return {"lat": lat, "lon": lon, "sigma_m": float(math.sqrt((w * w + h * h) / 12.0)),
+                    "n_measured": 0, "preset": self.preset}
+        mu, sd = self.predict("rover")
+        v = self.views["rover"]
+        k = np.unravel_index(np.argmax(mu - 2.0 * sd), mu.shape)
+        lat0, lon0 = v["lat"][k], v["lon"][k]
+        off = (np.arange(self.cfg.refine_n) - 0.5 * (self.cfg.refine_n - 1)) * self.cfg.refine_step_deg
+        la, lo = np.meshgrid(lat0 + off, lon0 + off, indexing="ij")
+        mu2, sd2 = self._predict_ll(la, lo)
+        j = np.unravel_index(np.argmax(mu2 - 2.0 * sd2), mu2.shape)
+        lat, lon = float(la[j]), float(lo[j])
+        # sigma_m: the spread of the region whose upper bound mu + 2 sd reaches the estimate's lower bound
+        best_lcb = float((mu2 - 2.0 * sd2)[j])
+        reach = (mu + 2.0 * sd) >= best_lcb
+        e, n = self.frame.to_en(v["lat"][reach], v["lon"][reach])
+        e0, n0 = self.frame.to_en(lat, lon)
+        sig = float(np.sqrt(np.mean((np.asarray(e) - e0) ** 2 + (np.asarray(n) - n0) ** 2))) if reach.any() else 0.0
+        return {"lat": lat, "lon": lon, "sigma_m": max(sig, 1.0), "n_measured": len(self.y), "preset": self.preset,
+                "kernel": str(self.gp.kernel_)}
+
+    def status(self) -> dict:
+        return {"preset": self.preset, "n_measured": len(self.y),
+                "kernel": None if self.gp is None else str(self.gp.kernel_)}
