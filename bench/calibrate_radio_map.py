@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 from afar_blocks.core import flightlog  # noqa: E402
 from afar_blocks.core.field import AFAR_FIELD  # noqa: E402
 from afar_blocks.core.offline import filter_record, replay_record  # noqa: E402
-from afar_blocks.core.pathloss import geometry  # noqa: E402
+from afar_blocks.core.pathloss import ElevationPattern, geometry  # noqa: E402
 from afar_blocks.core.paths import repo_dir, testbed_dir  # noqa: E402
 
 KNOTS = np.arange(0.0, 90.1, 10.0)
@@ -57,7 +57,8 @@ def flight_data(rec, mark=600.0):
 
 
 def hat(el_deg):
-    return np.stack([np.interp(el_deg, KNOTS, np.eye(KNOTS.size)[k]) for k in range(KNOTS.size)], 1)
+    """The pattern's interpolation basis (core.pathloss.ElevationPattern.basis) at these elevations."""
+    return ElevationPattern(tuple(KNOTS), tuple(np.zeros(KNOTS.size))).basis(np.radians(el_deg))
 
 
 def joint_pattern(data, names, theta, ret=False):
@@ -132,7 +133,7 @@ def kernel_fit(data, names, pattern_db, two=False):
             except np.linalg.LinAlgError:
                 return 1e12
             X = np.c_[np.ones(y.size), -10 * np.log10(d)]
-            r = y - np.interp(el, KNOTS, pattern_db) - 2.5 * X[:, 1]
+            r = y - hat(el) @ np.asarray(pattern_db) - 2.5 * X[:, 1]
             Xt = sla.solve_triangular(L, X, lower=True)
             rt = sla.solve_triangular(L, r, lower=True)
             A = Xt.T @ Xt + np.diag([1e-6, 1.0])

@@ -44,7 +44,8 @@ def dipole_db(el_rad):
 
 @dataclass(frozen=True)
 class ElevationPattern:
-    """A piecewise-linear elevation pattern in dB (knots in degrees, 0..90), evaluated on radians."""
+    """An elevation pattern in dB (knots in degrees, 0..90), evaluated on radians: piecewise linear, with a
+    smooth (quadratic, zero-slope) last segment into a null at 90 degrees."""
 
     knots_deg: tuple = AFAR_PATTERN_KNOTS_DEG
     gain_db: tuple = AFAR_PATTERN_DB
@@ -60,7 +61,29 @@ class ElevationPattern:
             raise ValueError("pattern gains must be finite")
 
     def __call__(self, el_rad):
-        return np.interp(np.degrees(el_rad), self.knots_deg, self.gain_db)
+        j, w = self._segment(el_rad)
+        g = np.asarray(self.gain_db, float)
+        return g[j] * (1.0 - w) + g[j + 1] * w
+
+    def _segment(self, el_rad):
+        k = np.asarray(self.knots_deg, float)
+        el = np.clip(np.degrees(np.asarray(el_rad, float)), k[0], k[-1])
+        j = np.clip(np.searchsorted(k, el, side="right") - 1, 0, k.size - 2)
+        w = (el - k[j]) / (k[j + 1] - k[j])
+        if k[-1] == 90.0:
+            w = np.where(j == k.size - 2, 1.0 - (1.0 - w) ** 2, w)
+        return j, w
+
+    def basis(self, el_rad):
+        """Interpolation weights of the knots at each elevation (shape el.shape + (knots,)): linear in
+        elevation, except on the last segment when the last knot is 90 degrees, where it is quadratic with zero
+        slope overhead (a null is a smooth minimum: a linear segment would give the mean power a cusp in the
+        horizontal distance right under the drone)."""
+        j, w = self._segment(el_rad)
+        out = np.zeros(np.shape(j) + (len(self.knots_deg),))
+        np.put_along_axis(out, j[..., None], (1.0 - w)[..., None], axis=-1)
+        np.put_along_axis(out, (j + 1)[..., None], w[..., None], axis=-1)
+        return out
 
     @property
     def null_depth_db(self) -> float:

@@ -135,7 +135,13 @@ class Planner:
 
     @property
     def alt_m(self) -> float:
-        a = self.field.search_alt_m if self.cfg.alt_m is None else self.cfg.alt_m
+        a = self.cfg.alt_m
+        try:
+            a = float(a)
+        except (TypeError, ValueError):
+            a = math.nan
+        if not math.isfinite(a):
+            a = self.field.search_alt_m
         return float(min(max(a, self.field.alt_min_m), self.field.alt_max_m))
 
     def safe(self, lat, lon, alt_m=None):
@@ -316,33 +322,36 @@ class InfoPlanner(Planner):
         self.current = None
         self.last_scores = None
 
-    def _candidates(self, radio_map):
+    def _nodes(self, radio_map):
+        """The strided sub-grid of the map's drone grid the planner works on: (flat node indices, shape)."""
         v = radio_map.views["drone"]
         s = self.cfg.target_stride
-        la, lo = v["lat"][::s, ::s], v["lon"][::s, ::s]
-        idx = np.arange(v["lat"].size).reshape(v["lat"].shape)[::s, ::s].ravel()
-        inside = self.field.drone_box.contains(la, lo, self.field.margin_m).ravel()
-        return la.ravel()[inside], lo.ravel()[inside], idx[inside]
+        idx = np.arange(v["lat"].size).reshape(v["lat"].shape)[::s, ::s]
+        return idx.ravel(), idx.shape
 
-    def information(self, radio_map, alt_m=None):
-        """Expected information (nats) of one sample at each node of the map's drone grid (flattened), and the
-        nodes' ENU coordinates."""
+    def information(self, radio_map, alt_m=None, nodes=None):
+        """Expected information (nats) of one sample at nodes of the map's drone grid (all of them by default,
+        flattened) and the nodes' ENU coordinates."""
         v = radio_map.views["drone"]
         alt = self.alt_m if alt_m is None else alt_m
+        nodes = np.arange(v["e"].size) if nodes is None else nodes
         parts = radio_map.particles(self.cfg.n_particles)
-        mean, coef_var, var = radio_map.predict_particles_view("drone", alt, parts)
+        mean, coef_var, var = radio_map.predict_particles_view("drone", alt, parts, nodes)
         w = parts["w"][:, None]
         m = (w * mean).sum(0)
         between = (w * (mean - m) ** 2).sum(0)
         within = var + (w * coef_var).sum(0)
-        return 0.5 * np.log1p(between / within), v["e"], v["n"]
+        return 0.5 * np.log1p(between / within), v["e"][nodes], v["n"][nodes]
 
     def next_target(self, radio_map, drone: dict, t_mission: float, history: dict | None = None):
         cfg = self.cfg
         events = []
         de, dn = _drone_enu(self.frame, drone, self.frame.to_en(*self.field.launch))
-        info, ge, gn = self.information(radio_map)
-        la, lo, idx = self._candidates(radio_map)
+        nodes, shape = self._nodes(radio_map)
+        info, ge, gn = self.information(radio_map, nodes=nodes)
+        v = radio_map.views["drone"]
+        inside = self.field.drone_box.contains(v["lat"].ravel()[nodes], v["lon"].ravel()[nodes], self.field.margin_m)
+        idx = np.flatnonzero(inside)
         if idx.size == 0:
             lat, lon = self.field.drone_box.centre
             return self._target(lat, lon, drone, "no candidate target: box centre"), events
@@ -355,7 +364,7 @@ class InfoPlanner(Planner):
         # information along the straight path to each target (points every path_step_m, snapped to the grid)
         npts = max(2, int(math.ceil(cfg.horizon_m / cfg.path_step_m)) + 1)
         frac = np.linspace(0.0, 1.0, npts)[None, :]
-        node = self._nearest_node(radio_map, de + (te - de)[:, None] * frac, dn + (tn - dn)[:, None] * frac)
+        node = self._nearest_node(ge, gn, shape, de + (te - de)[:, None] * frac, dn + (tn - dn)[:, None] * frac)
         # the mean along the path times the number of samples it takes = the information gathered on the way
         score = info[node].mean(1) * np.maximum(1.0, dist / cfg.path_step_m) / (dist / max(cfg.speed_mps, 0.1)
                                                                                 + cfg.overhead_s)
@@ -379,13 +388,13 @@ class InfoPlanner(Planner):
         tgt["info_nats"] = float(info[node[k]].mean())
         return tgt, events
 
-    def _nearest_node(self, radio_map, pe, pn):
-        v = radio_map.views["drone"]
-        la, lo = v["lat"], v["lon"]
-        ny, nx = la.shape
-        e0, n0 = v["e"][0], v["n"][0]
-        de_ = (v["e"][1] - v["e"][0]) if nx > 1 else 1.0        # grid is lat-major (ij): along lon first
-        dn_ = (v["n"][nx] - v["n"][0]) if ny > 1 else 1.0
+    @staticmethod
+    def _nearest_node(ge, gn, shape, pe, pn):
+        """Index (into the flattened sub-grid of ``shape``, lat-major) of the node nearest to each point."""
+        ny, nx = shape
+        e0, n0 = ge[0], gn[0]
+        de_ = (ge[1] - ge[0]) if nx > 1 else 1.0        # the grid is lat-major (ij): along lon first
+        dn_ = (gn[nx] - gn[0]) if ny > 1 else 1.0
         j = np.clip(np.rint((pe - e0) / de_), 0, nx - 1).astype(np.int64)
         i = np.clip(np.rint((pn - n0) / dn_), 0, ny - 1).astype(np.int64)
         return i * nx + j

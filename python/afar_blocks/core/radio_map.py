@@ -220,7 +220,7 @@ class PhysicsRadioMap:
         # prior precision and means of (P0, n, a); which are free
         self._free = np.array([True, True, self.cfg.a_sd > 0])
         self._m = np.array([0.0, self.cfg.n0, self.cfg.a0])
-        sds = np.array([self.cfg.p0_sd_db, self.cfg.n_sd, max(self.cfg.a_sd, 1.0)])
+        sds = np.array([self.cfg.p0_sd_db, self.cfg.n_sd, self.cfg.a_sd if self.cfg.a_sd > 0 else 1.0])
         self._lam = 1.0 / sds**2
         self._reset_state(C)
         self.samples: list[dict] = []
@@ -451,18 +451,20 @@ class PhysicsRadioMap:
         return {"lat": float(lat), "lon": float(lon), "sigma_m": sig, "e_m": e, "n_m": n,
                 "map_lat": float(self.cand_lat[k]), "map_lon": float(self.cand_lon[k]),
                 "p0_db": float(beta[k, 0]), "exponent": float(beta[k, 1]), "pattern_amp": float(beta[k, 2]),
+                "exponent_sd": float(math.sqrt(max(self._cov[k, 1, 1], 0.0))),
                 "n_measured": self._L.n, "n_bounds": self._B.n, "preset": self.preset}
 
     def particles(self, k: int = 200):
-        """The k most probable candidates: dict of e, n, weight (renormalised), beta (k x 3), index."""
+        """k candidates drawn from the posterior by systematic resampling (deterministic: strata midpoints), so
+        that a broad posterior gives spread particles and a sharp one repeats its mode: dict of e, n, weight
+        (multiplicity / k), beta (m x 3), cov (m x 3 x 3), index, for the m distinct candidates drawn."""
         ll, beta = self.log_posterior()
-        k = min(k, ll.size)
-        if ll.max() - ll.min() < 1e-12:      # flat (no sample yet): spread the particles over the box
-            idx = np.linspace(0, ll.size - 1, k).round().astype(np.int64)
-        else:
-            idx = np.argpartition(-ll, k - 1)[:k]
-        w = np.exp(ll[idx] - ll[idx].max())
-        return {"e": self.cand_e[idx], "n": self.cand_n[idx], "w": w / w.sum(), "beta": beta[idx],
+        w = np.exp(ll - ll.max())
+        cdf = np.cumsum(w)
+        cdf /= cdf[-1]
+        picks = np.searchsorted(cdf, (np.arange(k) + 0.5) / k)
+        idx, mult = np.unique(np.minimum(picks, ll.size - 1), return_counts=True)
+        return {"e": self.cand_e[idx], "n": self.cand_n[idx], "w": mult / mult.sum(), "beta": beta[idx],
                 "cov": self._cov[idx], "idx": idx}
 
     def _whitened_residual(self, c, beta_c):
@@ -510,15 +512,16 @@ class PhysicsRadioMap:
         var = np.maximum(h["sig_s_db"] ** 2 - (W * W).sum(0), 0.0) + h["sig_e_db"] ** 2
         return mean, var
 
-    def predict_particles_view(self, view, alt_m, parts):
+    def predict_particles_view(self, view, alt_m, parts, nodes=None):
         """As :meth:`predict_particles` on the nodes of a view grid ("drone"), using the kriging weights the map
         keeps up to date (O(n x nodes x particles), no solve). Returns (k x T) means, (k x T) variances of each
         particle's prediction (its coefficients' uncertainty included) and the (T,) shadowing + white
-        variance."""
+        variance. ``nodes``: only these (flat) node indices."""
         v = self.views[view]
         h = self.hyper
-        u, g = features(parts["e"], parts["n"], v["e"], v["n"], np.full(v["e"].size, alt_m), self.pattern,
-                        self.cfg.tx_h_m)
+        nodes = np.arange(v["e"].size) if nodes is None else np.asarray(nodes)
+        ve, vn = v["e"][nodes], v["n"][nodes]
+        u, g = features(parts["e"], parts["n"], ve, vn, np.full(ve.size, alt_m), self.pattern, self.cfg.tx_h_m)
         b = parts["beta"]
         mean = b[:, :1] + b[:, 1:2] * u + b[:, 2:3] * g
         cov = parts["cov"]
@@ -526,12 +529,12 @@ class PhysicsRadioMap:
         coef_var = (cov[:, 0, 0][:, None] + cov[:, 1, 1][:, None] * u * u + cov[:, 2, 2][:, None] * g * g
                     + 2 * cov[:, 0, 1][:, None] * u + 2 * cov[:, 0, 2][:, None] * g + 2 * cov[:, 1, 2][:, None] * u * g)
         if self._L.n == 0:
-            return mean, np.maximum(coef_var, 0.0), np.full(v["e"].size, h["sig_s_db"] ** 2 + h["sig_e_db"] ** 2)
+            return mean, np.maximum(coef_var, 0.0), np.full(ve.size, h["sig_s_db"] ** 2 + h["sig_e_db"] ** 2)
         idx = parts["idx"]
         Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
               - self._Ut.v[:, idx] * b[:, 1][None, :] - self._Gt.v[:, idx] * b[:, 2][None, :])
-        mean = mean + Rt.T @ self._Wv[view].v
-        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view], 0.0) + h["sig_e_db"] ** 2
+        mean = mean + Rt.T @ self._Wv[view].v[:, nodes]
+        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view][nodes], 0.0) + h["sig_e_db"] ** 2
         return mean, np.maximum(coef_var, 0.0), var
 
     # ------------------------------------------------------------------ hyperparameters

@@ -15,7 +15,8 @@ Two rules decide what a sample means (``rule``):
 
 - ``"quality_var"`` (the paper preset): accepted when the variance of quality over the sample is below a
   threshold; the threshold starts at ``var_threshold_db2`` (5 dB^2) and, until the first sample is accepted,
-  grows as 5 + 2^k after the k-th rejection (7, 11, 19, 35, 67, ...); it then stays where it was. Power is the
+  grows by 2^k at the k-th rejection (7, 11, 19, 35, 67, ...: DESIGN.md's "5 + 2^k" sequence); it then
+  stays where it was. Power is the
   mean of the readings in dB.
 - ``"censor"`` (the default): what the real records showed. A reading has *lost the pilot* when its quality is
   below ``q_lock_db`` **and** its power is within ``lost_margin_db`` of the noise floor (a strong reading with a
@@ -500,7 +501,7 @@ class SampleFilter:
             return self._accept(s, f"quality variance {s['quality_var']:.2f} < {thr:g} dB^2", "measured")
         if self.cfg.var_growth and not self._first_accepted:
             self._k_reject += 1
-            self.threshold_db2 = self.cfg.var_threshold_db2 + 2.0 ** self._k_reject
+            self.threshold_db2 += 2.0 ** self._k_reject       # 5, 7, 11, 19, 35, 67, ...
         return self._reject(s, f"quality variance {s['quality_var']:.2f} >= {thr:g} dB^2")
 
     def _judge_censor(self, s, p, q):
