@@ -141,10 +141,25 @@ def test_floor_estimate_and_censoring_of_pilot_lost_readings():
     assert abs(f.floor_db - (floor - 1.0)) < 1.5
     lost = [s for s in out if s["t_end"] < 20 and s["t_start"] > 2]
     assert lost and all(s["kind"] == "censored" for s in lost)
-    assert all(abs(s["bound_db"] - (f.floor_db + 15.0)) < 1e-9 for s in lost if s["t_start"] > 5)
+    # each censored sample's bound is the floor known when it closed + 15 dB; after a few seconds of noise
+    # (a few hundred readings) that floor is within 2 dB of the truth
+    assert all(abs(s["bound_db"] - (s["floor_db"] + 15.0)) < 1e-9 for s in lost)
+    assert all(abs(s["floor_db"] - (floor - 1.0)) < 2.0 for s in lost if s["t_start"] > 5)
     strong_s = [s for s in out if s["t_start"] > 21]
     assert strong_s and all(s["kind"] in ("measured", "saturated") for s in strong_s)
     assert all(abs(s["power_db"] - 20.0) < 1e-9 for s in strong_s)
+
+
+def test_samples_do_not_depend_on_how_the_readings_are_batched(testbed):
+    """A block takes whatever has queued: one reading or thousands at a time. The samples must be the same."""
+    rec = flightlog.read_flight(testbed / "afar2023-team328-loc2.csv")
+    a, _ = filter_record(rec, "default", chunk_s=0.1)
+    b, _ = filter_record(rec, "default", chunk_s=37.0)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert x[k] == y[k] or (isinstance(x[k], float) and math.isnan(x[k]) and math.isnan(y[k])), k
 
 
 def test_linear_power_mean_is_robust_to_deep_fades():

@@ -369,28 +369,48 @@ class SampleFilter:
         self.counts["below_alt"] += int((finite & ~guard & tel_ok & low).sum())
         use = finite & ~guard & tel_ok & ~low
         self.counts["used"] += int(use.sum())
+        # bins never span a gap; and the noise floor is refitted at fixed counts of noise-like readings, the
+        # samples closed before such a point using the floor from before it: split the batch there too, so
+        # that the samples do not depend on how the readings were batched
+        cuts = set(np.flatnonzero(gap).tolist())
+        refit_at = []
         if cfg.rule == "censor":
-            self._update_floor(p[use], q[use])
-        # bins never span a gap: split the batch at gaps
+            lowq = use & (q < cfg.q_noise_db)
+            cum = self._lowq_n + np.cumsum(lowq)
+            nxt = self._next_floor_fit()
+            while cum.size and cum[-1] >= nxt:
+                k = int(np.searchsorted(cum, nxt))      # the reading that reaches the count
+                refit_at.append(k + 1)
+                nxt = self._floor_schedule(nxt)
+            cuts |= set(refit_at)
         out = []
-        cuts = np.flatnonzero(gap)
-        starts = np.concatenate(([0], cuts))
-        ends = np.concatenate((cuts, [n]))
+        bounds = sorted(c for c in cuts if 0 < c < n)
+        starts = [0] + bounds
+        ends = bounds + [n]
+        refit_set = set(refit_at)
         for a, b in zip(starts, ends):
-            if a > 0 or (gap[0] if n else False):
+            if gap[a] if a < n else False:
                 out += self._close_bin(reason_if_short="stream gap")
             if b > a:
                 out += self._bin_readings(t[a:b], p[a:b], q[a:b], lat[a:b], lon[a:b], alt[a:b], use[a:b])
+                if cfg.rule == "censor":
+                    self._update_floor(p[a:b][use[a:b]], q[a:b][use[a:b]], refit=b in refit_set)
         return out
 
-    def _update_floor(self, p, q):
+    def _floor_schedule(self, n_at_fit):
+        return max(self.cfg.floor_min_readings, int(math.ceil(1.25 * n_at_fit)) + 30)
+
+    def _next_floor_fit(self):
+        return self.cfg.floor_min_readings if self.floor_db is None and self._lowq_at_fit == 0 \
+            else self._floor_schedule(self._lowq_at_fit)
+
+    def _update_floor(self, p, q, refit: bool):
         cfg = self.cfg
         sel = p[q < cfg.q_noise_db]
         if sel.size:
             self._lowq.append(sel)
             self._lowq_n += sel.size
-        if self._lowq_n >= cfg.floor_min_readings and (self.floor_db is None
-                                                        or self._lowq_n >= 1.25 * self._lowq_at_fit + 30):
+        if refit:
             allv = np.concatenate(self._lowq)
             self._lowq = [allv[-20000:]]
             self.floor_db = _gmm_lower_mode(self._lowq[0])

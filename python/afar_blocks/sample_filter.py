@@ -1,0 +1,199 @@
+"""sample_filter: readings + telemetry -> radio-map samples (a thin shell over core.sample_filter).
+
+Message ports: in ``meas`` (sounder readings), ``telemetry`` (drone positions), ``control`` (``{"mode": "hover",
+"duration_s": 6}``, ``{"mode": "continuous"}``, ``{"mode": "off"}``); out ``sample`` (every sample, accepted or
+not, DESIGN.md keys plus kind/bound_db/floor_db). The handlers only convert and enqueue; the filter runs in the
+block's own thread, which takes whatever has queued in one go (consecutive readings as one vectorised batch).
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import threading
+
+import pmt
+from gnuradio import gr
+
+from .core.messages import MessageError
+from .core.sample_filter import SampleFilter, filter_config
+from .pmtutil import from_pmt, to_pmt
+
+_STOP = object()
+
+
+def _overrides(config):
+    if config in (None, "", {}):
+        return None
+    if isinstance(config, dict):
+        return config
+    try:
+        d = json.loads(config)
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"sample_filter config must be a dict or a JSON object, got {config!r} ({exc})") from exc
+    if not isinstance(d, dict):
+        raise ValueError("sample_filter config must be a JSON object")
+    return d
+
+
+class sample_filter(gr.basic_block):
+    """Sample filter. ``preset``: "default" (continuous bins, pilot-lost readings kept as censored, saturation
+    flagged) or "paper" (hover samples, quality-variance rule); ``config``: a dict or JSON object overriding any
+    field of core.sample_filter.FilterConfig (e.g. ``{"bin_s": 2.0}``)."""
+
+    def __init__(self, preset: str = "default", config="", max_queue: int = 100000):
+        gr.basic_block.__init__(self, name="afar_sample_filter", in_sig=None, out_sig=None)
+        over = dict(_overrides(config) or {})
+        # GNU Radio drains each input port's queue in turn, so readings can run seconds (of stream time) ahead
+        # of the telemetry that goes with them when the flowgraph runs faster than real time: a reading waits
+        # for its telemetry up to 30 s of stream time here (a fix after it, or a dropout that long, decides)
+        over.setdefault("telemetry_timeout_s", 30.0)
+        self.core = SampleFilter(filter_config(preset, over))
+        self.preset = preset
+        self._q: queue.Queue = queue.Queue(maxsize=int(max_queue))
+        self._thread = None
+        self._n_in = 0        # messages enqueued (written by GNU Radio's thread only)
+        self._n_done = 0      # messages handled (written by the block's thread only)
+        self._lock = threading.Lock()
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+        self.n_out = 0
+        self._p_meas, self._p_tel, self._p_ctl = pmt.intern("meas"), pmt.intern("telemetry"), pmt.intern("control")
+        self._p_sample = pmt.intern("sample")
+        for p in (self._p_meas, self._p_tel, self._p_ctl):
+            self.message_port_register_in(p)
+        self.message_port_register_out(self._p_sample)
+        self.set_msg_handler(self._p_meas, self._on_meas)
+        self.set_msg_handler(self._p_tel, self._on_tel)
+        self.set_msg_handler(self._p_ctl, self._on_ctl)
+
+    # handlers: convert and enqueue only
+    def _put(self, kind, msg):
+        try:
+            self._q.put_nowait((kind, from_pmt(msg)))
+            self._n_in += 1
+        except queue.Full:
+            self.dropped += 1
+        except ValueError as exc:
+            self._error(f"{kind}: {exc}")
+
+    def _on_meas(self, msg):
+        self._put("meas", msg)
+
+    def _on_tel(self, msg):
+        self._put("telemetry", msg)
+
+    def _on_ctl(self, msg):
+        self._put("control", msg)
+
+    def _error(self, text):
+        self.errors += 1
+        self.last_error = text
+
+    # GNU Radio life cycle
+    def start(self):
+        self._thread = threading.Thread(target=self._run, name="afar-sample-filter", daemon=True)
+        self._thread.start()
+        return True
+
+    def stop(self):
+        if self._thread is not None:
+            self._q.put(_STOP)
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        return True
+
+    def _run(self):
+        while True:
+            item = self._q.get()
+            items = [item]
+            while True:                       # take everything queued: one batch
+                try:
+                    items.append(self._q.get_nowait())
+                except queue.Empty:
+                    break
+            stop = any(it is _STOP for it in items)
+            items = [it for it in items if it is not _STOP]
+            # restore the time order across ports (telemetry first at equal times; control keeps its place)
+            items = self._time_order(items)
+            try:
+                self._handle_batch(items)
+            finally:
+                self._n_done += len(items)
+            if stop:
+                with self._lock:
+                    out = self.core.flush()
+                self._publish(out)
+                return
+
+    @staticmethod
+    def _time_order(items):
+        def key(k_item):
+            k, (kind, msg) = k_item
+            try:
+                t = float(msg.get("t", math.nan)) if kind != "control" else math.nan
+            except (TypeError, ValueError, AttributeError):
+                t = math.nan
+            return (t if math.isfinite(t) else math.inf, 0 if kind == "telemetry" else 1, k)
+        if all(kind == "control" for kind, _ in items):
+            return items
+        # control messages apply at the time of the reading before them: sort the others, keep controls in
+        # place relative to their neighbours by giving them the previous item's time
+        last = -math.inf
+        keyed = []
+        for k, (kind, msg) in enumerate(items):
+            if kind == "control":
+                keyed.append(((last, 2, k), (kind, msg)))
+                continue
+            kk = key((k, (kind, msg)))
+            last = kk[0] if math.isfinite(kk[0]) else last
+            keyed.append((kk, (kind, msg)))
+        keyed.sort(key=lambda x: x[0])
+        return [it for _, it in keyed]
+
+    def _handle_batch(self, items):
+        out = []
+        i = 0
+        with self._lock:
+            while i < len(items):
+                kind, msg = items[i]
+                try:
+                    if kind == "meas":
+                        j = i
+                        while j < len(items) and items[j][0] == "meas":
+                            j += 1
+                        batch = [m for _, m in items[i:j]]
+                        for m in batch:
+                            for k in ("t", "power_db", "quality_db"):
+                                if k not in m:
+                                    raise MessageError(f"meas message lacks {k}")
+                        out += self.core.add_readings([float(m["t"]) for m in batch],
+                                                      [float(m["power_db"]) for m in batch],
+                                                      [float(m["quality_db"]) for m in batch],
+                                                      gap=[bool(m.get("gap", False)) for m in batch])
+                        i = j
+                        continue
+                    if kind == "telemetry":
+                        out += self.core.telemetry_msg(msg)
+                    elif kind == "control":
+                        out += self.core.control(msg)
+                except (MessageError, ValueError, TypeError) as exc:
+                    self._error(f"{kind}: {exc}")
+                i += 1
+        self._publish(out)
+
+    def _publish(self, samples):
+        for s in samples:
+            d = {k: v for k, v in s.items() if isinstance(v, (str, int, float, bool))}
+            self.message_port_pub(self._p_sample, to_pmt(d))
+            self.n_out += 1
+
+    # for the flowgraph's owner
+    def counts(self) -> dict:
+        with self._lock:
+            return dict(self.core.counts, dropped=self.dropped, errors=self.errors, published=self.n_out)
+
+    def pending(self) -> int:
+        """Messages queued or being handled (0: idle)."""
+        return self._n_in - self._n_done
