@@ -1,0 +1,228 @@
+"""afar_replay --flight: a real flight record replayed offline through the sample filter and the radio map.
+
+    afar_replay --flight FLIGHT.csv -o ESTIMATES.json [--preset paper|default|both] [--marks 180,600]
+                [--takeoff-s T] [--truth LAT,LON] [--plots DIR] [--baselines] [--config CONFIG.json] [-q]
+
+The record's readings and positions are fed, in time order, to the preset's sample filter and radio map (the
+paper preset takes its samples where the drone hovered, found from the record's ground speed; the default
+samples the whole path), and the estimate is taken at each mark (seconds after takeoff) from the samples that
+ended by then. Truth and takeoff time come from the ``*-flights.json`` beside the record, or from the options.
+The JSON holds ``estimates``: a list of {preset, mark_s, lat, lon, sigma_m, error_m (when the truth is known),
+...}; ``--baselines`` adds the strongest sample ("max") and the log-distance ML fit with exponent 2 ("mle").
+``--plots DIR`` writes one radio-map PNG per preset and mark (mu and sigma on both boxes, path, samples,
+estimate, truth; for the default preset also the transmitter posterior).
+
+``--config`` is a JSON file ``{"default": {"map": {...}, "filter": {...}}, "paper": {...}}`` of overrides.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+PROG = "afar_replay"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"{PROG} --flight", description="Replay a flight record offline through the "
+                                "sample filter and the radio map; estimates at the marks.")
+    p.add_argument("--flight", required=True, metavar="FLIGHT.csv", help="flight record (afar-testbed CSV format)")
+    p.add_argument("-o", "--out", metavar="ESTIMATES.json", help="write the estimates here (JSON)")
+    p.add_argument("--preset", choices=("paper", "default", "both"), default="both")
+    p.add_argument("--marks", default="180,600", help="seconds after takeoff, comma-separated (default 180,600)")
+    p.add_argument("--takeoff-s", type=float, default=None, help="takeoff time in the record's t_s (overrides "
+                   "the JSON beside it; default: first reading above 1 m)")
+    p.add_argument("--truth", default=None, metavar="LAT,LON", help="true transmitter position (overrides the JSON)")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write radio-map PNGs here")
+    p.add_argument("--baselines", action="store_true", help="also the strongest sample and the exponent-2 ML fit")
+    p.add_argument("--config", default=None, metavar="CONFIG.json", help="per-preset overrides (see above)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no table on stdout")
+    return p
+
+
+def _parse_truth(text):
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--truth must be LAT,LON in degrees, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 180):
+        raise ValueError(f"--truth {text!r} is not a latitude,longitude")
+    return lat, lon
+
+
+def _parse_marks(text):
+    try:
+        marks = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--marks must be numbers separated by commas, got {text!r}") from None
+    if not marks or any(not math.isfinite(m) or m < 0 for m in marks):
+        raise ValueError(f"--marks must be non-negative seconds, got {text!r}")
+    return marks
+
+
+def _load_config(path):
+    if path is None:
+        return {}
+    try:
+        cfg = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"--config {path}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--config {path}: not valid JSON ({exc})") from None
+    if not isinstance(cfg, dict) or any(k not in ("paper", "default") or not isinstance(v, dict) for k, v in cfg.items()):
+        raise ValueError(f"--config {path}: must be an object with 'paper' and/or 'default' sections")
+    for name, sec in cfg.items():
+        bad = sorted(set(sec) - {"map", "filter"})
+        if bad:
+            raise ValueError(f"--config {path}: section {name!r} has unknown key(s) {bad} (map, filter)")
+    return cfg
+
+
+def plot_mark(path, preset, mark, radio_map, samples, est, truth, field):
+    """One PNG: power map mu and sigma over both boxes with the path, samples, estimate and truth (and for the
+    default preset the transmitter posterior)."""
+    import warnings
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    frame = field.frame
+    panels = ["mu", "sigma"] + (["posterior"] if hasattr(radio_map, "posterior") else [])
+    warnings.filterwarnings("ignore", message="The input coordinates to pcolormesh")  # ENU of a lat/lon grid
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 5.0), constrained_layout=True)
+    mus = {v: radio_map.predict(v) for v in ("rover", "drone")}
+    vals = np.concatenate([np.ravel(mus[v][0]) for v in mus])
+    vals = vals[np.isfinite(vals)]
+    lo_hi = (np.percentile(vals, 2), np.percentile(vals, 98)) if vals.size else (None, None)
+    pe = np.array([s["lat"] for s in samples if math.isfinite(s.get("lat", math.nan))])
+    po = np.array([s["lon"] for s in samples if math.isfinite(s.get("lon", math.nan))])
+    for ax, what in zip(np.atleast_1d(axes), panels):
+        if what == "posterior":
+            post = radio_map.posterior()
+            E = radio_map.cand_e.reshape(radio_map.grid_shape)
+            N = radio_map.cand_n.reshape(radio_map.grid_shape)
+            im = ax.pcolormesh(E, N, np.log10(np.maximum(post, 1e-12)), vmin=-8, vmax=float(np.log10(post.max())),
+                               shading="auto", cmap="magma")
+            fig.colorbar(im, ax=ax, label="log10 P(transmitter here)")
+        else:
+            for v in ("rover", "drone"):
+                mu, sd = mus[v]
+                la, lo = radio_map.views[v]["lat"], radio_map.views[v]["lon"]
+                E, N = frame.to_en(la, lo)
+                z = mu if what == "mu" else sd
+                if not np.isfinite(z).any():
+                    continue
+                kw = dict(vmin=lo_hi[0], vmax=lo_hi[1]) if what == "mu" and lo_hi[0] is not None else {}
+                im = ax.pcolormesh(E, N, z, shading="auto", cmap="viridis" if what == "mu" else "cividis", **kw)
+            fig.colorbar(im, ax=ax, label="power mu (dB)" if what == "mu" else "power sigma (dB)")
+        for box, style in ((field.drone_box, "w-"), (field.rover_box, "w--")):
+            ring = np.array(box.polygon())
+            be, bn = frame.to_en(ring[:, 0], ring[:, 1])
+            ax.plot(be, bn, style, lw=1.0)
+        if pe.size:
+            se, sn = frame.to_en(pe, po)
+            ax.plot(se, sn, "-", color="0.85", lw=0.6)
+            kinds = [s.get("kind", "measured") for s in samples if math.isfinite(s.get("lat", math.nan))]
+            cens = np.array([k == "censored" for k in kinds])
+            acc = np.array([k in ("measured", "saturated") for k in kinds])
+            if acc.any():
+                ax.scatter(se[acc], sn[acc], s=5, c="k", label="samples")
+            if cens.any():
+                ax.scatter(se[cens], sn[cens], s=8, marker="x", c="r", lw=0.6, label="pilot lost")
+        ee, en = frame.to_en(est["lat"], est["lon"])
+        ax.plot(ee, en, "P", color="m", ms=11, mec="w", label="estimate")
+        if est.get("sigma_m") and math.isfinite(est["sigma_m"]):
+            a = np.linspace(0, 2 * np.pi, 100)
+            ax.plot(ee + est["sigma_m"] * np.cos(a), en + est["sigma_m"] * np.sin(a), "m:", lw=1)
+        if truth is not None:
+            te, tn = frame.to_en(*truth)
+            ax.plot(te, tn, "*", color="r", ms=14, mec="w", label="truth")
+        ax.set_aspect("equal")
+        ax.set_xlabel("east (m)")
+        ax.set_ylabel("north (m)")
+        ax.set_title(f"{preset}, {mark:.0f} s: {what}")
+    np.atleast_1d(axes)[0].legend(loc="lower left", fontsize=7)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        return 0
+    except ValueError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
+    from ..core import flightlog
+    from ..core.field import AFAR_FIELD
+    from ..core.offline import replay_record
+
+    truth = _parse_truth(args.truth) if args.truth else None
+    marks = _parse_marks(args.marks)
+    cfg = _load_config(args.config)
+    rec = flightlog.read_flight(args.flight, takeoff_s=args.takeoff_s, truth=truth)
+    presets = ("paper", "default") if args.preset == "both" else (args.preset,)
+    plots = None
+    if args.plots:
+        plots = Path(args.plots)
+        plots.mkdir(parents=True, exist_ok=True)
+
+    written = []
+
+    def on_mark(preset, mark, m, samples):
+        if plots is None:
+            return
+        est = m.estimate()
+        path = plots / f"{rec.name}-{preset}-{mark:.0f}s.png"
+        plot_mark(path, preset, mark, m, samples, est, rec.truth, AFAR_FIELD)
+        written.append(str(path))
+
+    t0 = time.time()
+    rows = replay_record(rec, presets, marks, baselines=args.baselines, on_mark=on_mark,
+                         map_overrides={k: v.get("map") for k, v in cfg.items()},
+                         filter_overrides={k: v.get("filter") for k, v in cfg.items()})
+    elapsed = time.time() - t0
+    end = float(rec.t_mission[-1])
+    out = {"flight": rec.name, "record": str(rec.path), "takeoff_s": float(rec.takeoff_s),
+           "truth": None if rec.truth is None else {"lat": rec.truth[0], "lon": rec.truth[1]},
+           "record_end_mission_s": end, "marks_s": marks, "seconds": elapsed,
+           "estimates": [{k: v for k, v in r.items() if k != "filter_counts"} for r in rows], "plots": written}
+    for r in out["estimates"]:
+        if r["mark_s"] > end:
+            r["note"] = f"the record ends {end:.0f} s after takeoff: estimate from all of it"
+    if args.out:
+        p = Path(args.out)
+        if p.parent and not p.parent.exists():
+            p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(out, indent=1, default=float) + "\n")
+    if not args.quiet:
+        print(f"{rec.name}: takeoff at {rec.takeoff_s:.1f} s, "
+              + ("truth unknown" if rec.truth is None else f"truth {rec.truth[0]:.6f}, {rec.truth[1]:.6f}")
+              + f" ({elapsed:.1f} s)")
+        print(f"{'preset':8s} {'mark_s':>6s} {'lat':>11s} {'lon':>12s} {'sigma_m':>8s} {'error_m':>8s}")
+        for r in out["estimates"]:
+            err = "" if r["error_m"] is None else f"{r['error_m']:8.1f}"
+            sig = "" if r["sigma_m"] is None else f"{r['sigma_m']:8.1f}"
+            print(f"{r['preset']:8s} {r['mark_s']:6.0f} {r['lat']:11.6f} {r['lon']:12.6f} {sig:>8s} {err:>8s}")
+        for w in written:
+            print("wrote", w)
+        if args.out:
+            print("wrote", args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
