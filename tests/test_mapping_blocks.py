@@ -137,3 +137,21 @@ def test_bad_messages_are_counted_not_fatal():
         afar_blocks.sample_filter("default", config="{bin_s: 2")
     with pytest.raises(ValueError, match="sections"):
         afar_blocks.radio_mapper("default", config={"maps": {}})
+
+
+def test_readings_without_any_telemetry_are_judged_after_the_wall_timeout():
+    tb = gr.top_block()
+    filt = afar_blocks.sample_filter("default", telemetry_wall_s=0.5)
+    dbg = blocks.message_debug()
+    tb.msg_connect(filt, "sample", dbg, "store")
+    tb.start()
+    for i in range(90):                          # 3 s of readings, no telemetry at all (a GPS/link outage)
+        filt._post(pmt.intern("meas"), to_pmt({"t": 0.03276 * i, "power_db": 10.0, "quality_db": 72.0}))
+    deadline = time.time() + 10
+    while time.time() < deadline and filt.counts()["no_telemetry"] < 90:
+        time.sleep(0.05)
+    tb.stop()
+    tb.wait()
+    c = filt.counts()
+    assert c["no_telemetry"] == 90 and c["used"] == 0
+    assert all(not s["accepted"] for s in _messages(dbg))

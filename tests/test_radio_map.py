@@ -85,10 +85,11 @@ def test_online_updates_equal_a_batch_build():
     sat = dict(samples[75], kind="saturated", bound_db=samples[75]["power_db"])
     samples = samples[:75] + [sat] + samples[76:]
     assert any(s["kind"] == "censored" for s in samples)
-    online = make_radio_map("default")
+    exact = {"store_dtype": "float64"}
+    online = make_radio_map("default", exact)
     for s in samples:
         online.add_sample(s)
-    batch = make_radio_map("default")
+    batch = make_radio_map("default", exact)
     batch._batch_add(samples)
     assert online.n_measured == batch.n_measured and online.n_bounds == batch.n_bounds
     l1, b1 = online.log_posterior()
@@ -101,6 +102,16 @@ def test_online_updates_equal_a_batch_build():
         assert np.allclose(mu1, mu2, atol=1e-8) and np.allclose(sd1, sd2, atol=1e-8)
     e1, e2 = online.estimate(), batch.estimate()
     assert abs(e1["lat"] - e2["lat"]) < 1e-9 and abs(e1["sigma_m"] - e2["sigma_m"]) < 1e-6
+    # the default stores the whitened regressors in float32 (half the memory): the posterior moves by less
+    # than 0.01 nats (float32 keeps 7 digits of terms summed over 150 samples) and the estimate by < 1 cm
+    lite = make_radio_map("default")
+    for s in samples:
+        lite.add_sample(s)
+    l3, _ = lite.log_posterior()
+    top = l1 > l1.max() - 20
+    assert np.max(np.abs((l3 - l3.max()) - (l1 - l1.max()))[top]) < 0.01
+    e3 = lite.estimate()
+    assert distance_m(e1["lat"], e1["lon"], e3["lat"], e3["lon"]) < 0.01
 
 
 def test_localises_a_synthetic_transmitter_within_the_cramer_rao_bound():
@@ -176,10 +187,11 @@ def test_background_refit_never_blocks_updates_and_swaps_in():
     # the field was drawn with 8 dB shadowing and 2 dB white: the refit moves the spreads that way
     assert Holder.map.hyper["sig_s_db"] > before["sig_s_db"]
     assert time.perf_counter() - t0 < 30
-    # a batch rebuild with the new hyperparameters equals the swapped-in map
+    # a batch rebuild with the new hyperparameters equals the swapped-in map (to float32 storage: 0.01 nats)
     ref = Holder.map.rebuilt(Holder.map.hyper)
-    assert np.allclose(ref.log_posterior()[0] - ref.log_posterior()[0].max(),
-                       Holder.map.log_posterior()[0] - Holder.map.log_posterior()[0].max(), atol=1e-6)
+    a, b = ref.log_posterior()[0], Holder.map.log_posterior()[0]
+    top = a > a.max() - 20
+    assert np.max(np.abs((a - a.max()) - (b - b.max()))[top]) < 0.01
 
 
 def test_paper_preset_is_the_published_gp():

@@ -11,6 +11,7 @@ import json
 import math
 import queue
 import threading
+import time
 
 import pmt
 from gnuradio import gr
@@ -41,14 +42,17 @@ class sample_filter(gr.basic_block):
     flagged) or "paper" (hover samples, quality-variance rule); ``config``: a dict or JSON object overriding any
     field of core.sample_filter.FilterConfig (e.g. ``{"bin_s": 2.0}``)."""
 
-    def __init__(self, preset: str = "default", config="", max_queue: int = 100000):
+    def __init__(self, preset: str = "default", config="", max_queue: int = 100000, telemetry_wall_s: float = 2.0):
         gr.basic_block.__init__(self, name="afar_sample_filter", in_sig=None, out_sig=None)
         over = dict(_overrides(config) or {})
-        # GNU Radio drains each input port's queue in turn, so readings can run seconds (of stream time) ahead
-        # of the telemetry that goes with them when the flowgraph runs faster than real time: a reading waits
-        # for its telemetry up to 30 s of stream time here (a fix after it, or a dropout that long, decides)
-        over.setdefault("telemetry_timeout_s", 30.0)
+        # GNU Radio drains each input port's queue in turn, so readings can run far ahead (in stream time) of
+        # the telemetry that goes with them when the flowgraph runs faster than real time. Here a reading
+        # waits for a fix after it; only when no telemetry has come for telemetry_wall_s seconds of wall time
+        # are the waiting readings judged (and, lacking telemetry around them, counted and left out).
+        over.setdefault("telemetry_timeout_s", 1e9)
         self.core = SampleFilter(filter_config(preset, over))
+        self.telemetry_wall_s = float(telemetry_wall_s)
+        self._last_tel_wall = time.monotonic()
         self.preset = preset
         self._q: queue.Queue = queue.Queue(maxsize=int(max_queue))
         self._thread = None
@@ -82,6 +86,7 @@ class sample_filter(gr.basic_block):
         self._put("meas", msg)
 
     def _on_tel(self, msg):
+        self._last_tel_wall = time.monotonic()
         self._put("telemetry", msg)
 
     def _on_ctl(self, msg):
@@ -106,7 +111,11 @@ class sample_filter(gr.basic_block):
 
     def _run(self):
         while True:
-            item = self._q.get()
+            try:
+                item = self._q.get(timeout=0.25)
+            except queue.Empty:
+                self._expire_if_stale()
+                continue
             items = [item]
             while True:                       # take everything queued: one batch
                 try:
@@ -119,6 +128,7 @@ class sample_filter(gr.basic_block):
             items = self._time_order(items)
             try:
                 self._handle_batch(items)
+                self._expire_if_stale()
             finally:
                 self._n_done += len(items)
             if stop:
@@ -126,6 +136,12 @@ class sample_filter(gr.basic_block):
                     out = self.core.flush()
                 self._publish(out)
                 return
+
+    def _expire_if_stale(self):
+        if self.core.n_pending and time.monotonic() - self._last_tel_wall > self.telemetry_wall_s:
+            with self._lock:
+                out = self.core.expire()
+            self._publish(out)
 
     @staticmethod
     def _time_order(items):

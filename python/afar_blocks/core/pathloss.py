@@ -25,6 +25,7 @@ Everything here is vectorised: candidates x drone positions arrays, no Python lo
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,8 @@ import numpy as np
 # flights by bench/calibrate_radio_map.py (per-flight P0 and exponent, shared pattern, correlated shadowing).
 AFAR_PATTERN_KNOTS_DEG = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0)
 AFAR_PATTERN_DB = (-14.75, -7.78, -1.69, 0.47, 0.0, -0.99, -4.15, -6.61, -8.71, -10.56)
+LUT_DEG = 0.005
+LUT_X = 40001
 
 
 def dipole_db(el_rad):
@@ -59,15 +62,40 @@ class ElevationPattern:
             raise ValueError("pattern knots must increase within 0..90 degrees")
         if not np.all(np.isfinite(g)):
             raise ValueError("pattern gains must be finite")
+        # lookup tables (the map evaluates the pattern at ~10^7 geometries per rebuild): every LUT_DEG of
+        # elevation, and over x = cos^2(elevation) = r^2 / d^2 in LUT_X steps (no arctan needed)
+        grid = np.radians(np.arange(0.0, 90.0 + LUT_DEG / 2, LUT_DEG))
+        j, w = self._segment(grid)
+        object.__setattr__(self, "_lut", g[j] * (1.0 - w) + g[j + 1] * w)
+        xs = np.linspace(0.0, 1.0, LUT_X)
+        j, w = self._segment(np.arccos(np.sqrt(xs)))
+        object.__setattr__(self, "_lut_x", g[j] * (1.0 - w) + g[j + 1] * w)
 
     def __call__(self, el_rad):
+        """Gain (dB) at elevations in radians (clipped to 0..90 degrees); exact at the table's nodes, within
+        0.002 dB of the interpolation between them."""
+        x = np.asarray(el_rad, float) * (1.0 / math.radians(LUT_DEG))
+        i = np.rint(x, out=x if isinstance(x, np.ndarray) and x is not el_rad else None)
+        i = np.minimum(np.maximum(i, 0), self._lut.size - 1).astype(np.intp)
+        return self._lut[i]
+
+    def of_cos2(self, x):
+        """Gain at elevations given by x = cos^2(elevation) = r^2 / (r^2 + dz^2), x in [0, 1] (overwrites a
+        float array x passed in). Within 0.01 dB of the interpolation above 1 degree of elevation."""
+        x = np.asarray(x, float)
+        x *= LUT_X - 1
+        np.rint(x, out=x)
+        return self._lut_x[x.astype(np.intp)]
+
+    def exact(self, el_rad):
+        """The interpolation itself, without the table."""
         j, w = self._segment(el_rad)
         g = np.asarray(self.gain_db, float)
         return g[j] * (1.0 - w) + g[j + 1] * w
 
     def _segment(self, el_rad):
         k = np.asarray(self.knots_deg, float)
-        el = np.clip(np.degrees(np.asarray(el_rad, float)), k[0], k[-1])
+        el = np.minimum(np.maximum(np.degrees(np.asarray(el_rad, float)), k[0]), k[-1])
         j = np.clip(np.searchsorted(k, el, side="right") - 1, 0, k.size - 2)
         w = (el - k[j]) / (k[j + 1] - k[j])
         if k[-1] == 90.0:
@@ -131,8 +159,19 @@ def geometry(cand_e, cand_n, e, n, h, tx_h_m: float = 1.0):
 def features(cand_e, cand_n, e, n, h, pattern=AFAR_PATTERN, tx_h_m: float = 1.0):
     """The two candidate-dependent regressors of the mean: u = -10 log10(d) (its coefficient is the exponent
     n) and g = pattern(elevation) (its coefficient is the pattern amplitude a). C x N arrays each."""
-    _, d, el = geometry(cand_e, cand_n, e, n, h, tx_h_m)
-    return -10.0 * np.log10(d), pattern(el)
+    ce = np.asarray(cand_e, float).reshape(-1, 1)
+    cn = np.asarray(cand_n, float).reshape(-1, 1)
+    dz = np.maximum(np.asarray(h, float).reshape(1, -1) - tx_h_m, 0.5)
+    dx = np.asarray(e, float).reshape(1, -1) - ce
+    r2 = dx * dx
+    dy = np.asarray(n, float).reshape(1, -1) - cn
+    r2 += dy * dy
+    del dx, dy
+    d2 = r2 + dz * dz
+    r2 /= d2                                   # cos^2(elevation)
+    u = np.log10(d2, out=d2)
+    u *= -5.0
+    return u, pattern.of_cos2(r2)
 
 
 def exp_corr(pa, pb, corr_m: float):

@@ -74,10 +74,11 @@ class MapConfig:
     a_lim: tuple = (0.0, 4.0)
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
-    active_nats: float = 30.0
+    active_nats: float = 20.0      # bounds are evaluated where the Gaussian part is within this of its top
     refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
     refit_every: int = 60
     refit_params: str = "scale"    # "scale": one factor on sig_s and sig_e (corr_m kept); "all": the three
+    store_dtype: str = "float32"   # the n x candidates whitened regressors ("float64": exact, twice the memory)
     hyper_prior_sd: float = 0.3    # log-normal prior sd around sig_s_db, corr_m, sig_e_db
     # paper preset
     offset_db: float = 50.0
@@ -103,6 +104,8 @@ class MapConfig:
             raise ValueError("n_sd must be positive")
         if self.a_sd < 0:
             raise ValueError("a_sd must be >= 0")
+        if self.store_dtype not in ("float32", "float64"):
+            raise ValueError("store_dtype must be 'float32' or 'float64'")
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -150,19 +153,28 @@ def _box_grid_enu(box: Box, frame, step_m: float):
 
 
 class _Rows:
-    """A growable (rows x cols) float64 matrix; rows appended one at a time (amortised)."""
+    """A growable (rows x cols) matrix; rows appended one at a time (capacity grows by a quarter)."""
 
-    def __init__(self, cols: int, cap: int = 256):
-        self.a = np.empty((cap, cols))
+    def __init__(self, cols: int, cap: int = 64, dtype=np.float64):
+        self.a = np.empty((cap, cols), dtype=dtype)
         self.n = 0
 
-    def append(self, row):
-        if self.n == self.a.shape[0]:
-            new = np.empty((2 * self.a.shape[0], self.a.shape[1]))
+    def _grow(self, need):
+        if need > self.a.shape[0]:
+            new = np.empty((max(need, int(1.25 * self.a.shape[0]) + 32), self.a.shape[1]), dtype=self.a.dtype)
             new[: self.n] = self.a[: self.n]
             self.a = new
+
+    def append(self, row):
+        self._grow(self.n + 1)
         self.a[self.n] = row
         self.n += 1
+
+    def set(self, M, spare: int = 64):
+        """Replace the contents by the rows of M (capacity for ``spare`` more)."""
+        self.a = np.empty((M.shape[0] + spare, M.shape[1]), dtype=self.a.dtype)
+        self.a[: M.shape[0]] = M
+        self.n = M.shape[0]
 
     @property
     def v(self):
@@ -172,18 +184,25 @@ class _Rows:
 class _Lower:
     """A growable lower-triangular Cholesky factor."""
 
-    def __init__(self, cap: int = 256):
+    def __init__(self, cap: int = 64):
         self.a = np.zeros((cap, cap))
         self.n = 0
 
     def append(self, l, d):
         if self.n == self.a.shape[0]:
-            new = np.zeros((2 * self.n, 2 * self.n))
+            m = int(1.25 * self.n) + 32
+            new = np.zeros((m, m))
             new[: self.n, : self.n] = self.a[: self.n, : self.n]
             self.a = new
         self.a[self.n, : self.n] = l
         self.a[self.n, self.n] = d
         self.n += 1
+
+    def set(self, L, spare: int = 64):
+        m = L.shape[0]
+        self.a = np.zeros((m + spare, m + spare))
+        self.a[:m, :m] = L
+        self.n = m
 
     @property
     def v(self):
@@ -232,8 +251,9 @@ class PhysicsRadioMap:
         self._P = _Rows(3)
         self._y = []
         self._L = _Lower()
-        self._Ut = _Rows(C)
-        self._Gt = _Rows(C)
+        dt = np.dtype(self.cfg.store_dtype)
+        self._Ut = _Rows(C, dtype=dt)
+        self._Gt = _Rows(C, dtype=dt)
         self._ot = []
         self._yt = []
         self._Wv = {k: _Rows(v["e"].size) for k, v in self.views.items()}
@@ -245,8 +265,8 @@ class PhysicsRadioMap:
         self._B = _Rows(3)
         self._Bv = []
         self._Bs = []
-        self._Bu = _Rows(C)
-        self._Bg = _Rows(C)
+        self._Bu = _Rows(C, dtype=dt)
+        self._Bg = _Rows(C, dtype=dt)
         self._Bw = np.zeros(0)
 
     @property
@@ -299,8 +319,9 @@ class PhysicsRadioMap:
             l = sla.solve_triangular(self._L.v, k, lower=True, check_finite=False)
             d2 = kpp - l @ l
             d = math.sqrt(max(d2, 1e-9 * kpp))
-            ut = (u - l @ self._Ut.v) / d
-            gt = (g - l @ self._Gt.v) / d
+            ls = l.astype(self._Ut.a.dtype)          # a gemv in the storage precision
+            ut = (u - ls @ self._Ut.v) / d
+            gt = (g - ls @ self._Gt.v) / d
             ot = (1.0 - l @ np.asarray(self._ot)) / d
             yt = (y - l @ np.asarray(self._yt)) / d
         else:
@@ -317,6 +338,8 @@ class PhysicsRadioMap:
         self._y.append(y)
         self._Ut.append(ut)
         self._Gt.append(gt)
+        ut = self._Ut.a[self._Ut.n - 1].astype(np.float64)    # the statistics from the values as stored
+        gt = self._Gt.a[self._Gt.n - 1].astype(np.float64)
         self._ot.append(ot)
         self._yt.append(yt)
         st = self._st
@@ -363,19 +386,37 @@ class PhysicsRadioMap:
         mvec = self._m
         # residual r = y - X m; b = X^T K^-1 r, rr = r^T K^-1 r
         b = bx - S @ mvec
-        rr = (st["yy"] - 2.0 * (bx @ mvec) + np.einsum("i,cij,j->c", mvec, S, mvec))
+        rr = st["yy"] - 2.0 * (bx @ mvec) + ((S @ mvec) * mvec).sum(1)
         free = np.flatnonzero(self._free)
-        A = S[:, free][:, :, free] + np.diag(self._lam[free])
-        bf = b[:, free]
-        Lc = np.linalg.cholesky(A)
-        z = np.linalg.solve(Lc, bf[..., None])[..., 0]
-        ll = -0.5 * (rr - (z * z).sum(1)) - np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(1)
-        Ainv = np.linalg.inv(A)
-        delta = (Ainv @ bf[..., None])[..., 0]
         beta = np.tile(mvec, (C, 1))
-        beta[:, free] += delta
         cov = np.zeros((C, 3, 3))
-        cov[np.ix_(np.arange(C), free, free)] = Ainv
+        if free.size == 2:
+            # (P0, n) free, the pattern amplitude fixed (the default): 2 x 2 in closed form
+            i, j = free
+            a = S[:, i, i] + self._lam[i]
+            bb = S[:, i, j]
+            c = S[:, j, j] + self._lam[j]
+            b1, b2 = b[:, i], b[:, j]
+            l11 = np.sqrt(a)
+            l21 = bb / l11
+            l22 = np.sqrt(c - l21 * l21)
+            z1 = b1 / l11
+            z2 = (b2 - l21 * z1) / l22
+            ll = -0.5 * (rr - z1 * z1 - z2 * z2) - np.log(l11) - np.log(l22)
+            det = a * c - bb * bb
+            cov[:, i, i], cov[:, j, j] = c / det, a / det
+            cov[:, i, j] = cov[:, j, i] = -bb / det
+            beta[:, i] += (c * b1 - bb * b2) / det
+            beta[:, j] += (a * b2 - bb * b1) / det
+        else:
+            A = S[:, free][:, :, free] + np.diag(self._lam[free])
+            bf = b[:, free]
+            Lc = np.linalg.cholesky(A)
+            z = np.linalg.solve(Lc, bf[..., None])[..., 0]
+            ll = -0.5 * (rr - (z * z).sum(1)) - np.log(np.diagonal(Lc, axis1=1, axis2=2)).sum(1)
+            Ainv = np.linalg.inv(A)
+            beta[:, free] += (Ainv @ bf[..., None])[..., 0]
+            cov[np.ix_(np.arange(C), free, free)] = Ainv
         var = np.diagonal(cov, axis1=1, axis2=2)
         # truncated priors: log P(coefficient within its limits | data, c)
         for j, lim in ((1, self.cfg.n_lim), (2, self.cfg.a_lim)):
@@ -396,11 +437,12 @@ class PhysicsRadioMap:
         s = math.hypot(self.hyper["sig_s_db"], self.hyper["sig_e_db"])
         sign = np.asarray(self._Bs)[:, None]
         zz = sign * (np.asarray(self._Bv)[:, None] - mu) / s
-        lz = log_ndtr(zz)
         eps = self.cfg.censor_eps
-        if eps > 0:
-            lz = np.logaddexp(math.log1p(-eps) + lz, math.log(eps))
-        return (self._Bw[:, None] * lz).sum(0)
+        if eps > 0:      # log((1 - eps) Phi(z) + eps): bounded below by log(eps), no underflow to fear
+            lz = np.log(ndtr(zz) * (1.0 - eps) + eps)
+        else:
+            lz = log_ndtr(zz)
+        return self._Bw @ lz
 
     def log_posterior(self):
         """(log posterior over the candidates up to a constant, posterior coefficients (C x 3))."""
@@ -628,39 +670,37 @@ class PhysicsRadioMap:
             h = self.hyper
             K = self._kern(P, P) + h["sig_e_db"] ** 2 * np.eye(y.size)
             L = np.linalg.cholesky(K)
-            u, g = features(self.cand_e, self.cand_n, P[:, 0], P[:, 1], P[:, 2], self.pattern, self.cfg.tx_h_m)
-            Ut = sla.solve_triangular(L, u.T, lower=True, check_finite=False)
-            Gt = sla.solve_triangular(L, g.T, lower=True, check_finite=False)
-            ot = sla.solve_triangular(L, np.ones(y.size), lower=True, check_finite=False)
-            yt = sla.solve_triangular(L, y, lower=True, check_finite=False)
             m = y.size
-            self._L = _Lower(cap=max(256, 2 * m))
-            self._L.a[:m, :m] = L
-            self._L.n = m
-            for rows, M in ((self._P, P), (self._Ut, Ut), (self._Gt, Gt)):
-                rows.a = np.empty((max(256, 2 * m), M.shape[1]))
-                rows.a[:m] = M
-                rows.n = m
+            ot = sla.solve_triangular(L, np.ones(m), lower=True, check_finite=False)
+            yt = sla.solve_triangular(L, y, lower=True, check_finite=False)
+            self._L.set(L)
+            self._P.set(P)
             self._ot, self._yt, self._y = list(ot), list(yt), list(y)
-            for name, v in self.views.items():
-                kv = self._kern_alt(P, v)   # view points at each sample's own altitude, as in _add_measured
-                W = sla.solve_triangular(L, kv, lower=True, check_finite=False)
-                rows = _Rows(v["e"].size, cap=max(256, 2 * m))
-                rows.a[:m] = W
-                rows.n = m
-                self._Wv[name] = rows
-                self._w2[name] = (W * W).sum(0)
+            C = self.cand_e.size
+            dt = self._Ut.a.dtype
+            Ut = np.empty((m + 64, C), dt)
+            Gt = np.empty((m + 64, C), dt)
             st = self._st
-            st["oo"] = float(ot @ ot)
-            st["yo"] = float(yt @ ot)
-            st["yy"] = float(yt @ yt)
-            st["ou"] = ot @ Ut
-            st["og"] = ot @ Gt
-            st["uu"] = np.einsum("ij,ij->j", Ut, Ut)
-            st["ug"] = np.einsum("ij,ij->j", Ut, Gt)
-            st["gg"] = np.einsum("ij,ij->j", Gt, Gt)
-            st["yu"] = yt @ Ut
-            st["yg"] = yt @ Gt
+            st["oo"], st["yo"], st["yy"] = float(ot @ ot), float(yt @ ot), float(yt @ yt)
+            for a in range(0, C, 2048):                 # candidates in chunks: small transients
+                b = min(C, a + 2048)
+                u, g = features(self.cand_e[a:b], self.cand_n[a:b], P[:, 0], P[:, 1], P[:, 2], self.pattern,
+                                self.cfg.tx_h_m)
+                Z = sla.solve_triangular(L, np.concatenate([u.T, g.T], axis=1), lower=True, check_finite=False)
+                Ut[:m, a:b] = Z[:, : b - a]
+                Gt[:m, a:b] = Z[:, b - a:]
+                U = Ut[:m, a:b].astype(np.float64)       # statistics from the stored values
+                G = Gt[:m, a:b].astype(np.float64)
+                st["ou"][a:b], st["og"][a:b] = ot @ U, ot @ G
+                st["uu"][a:b], st["gg"][a:b] = np.einsum("ij,ij->j", U, U), np.einsum("ij,ij->j", G, G)
+                st["ug"][a:b] = np.einsum("ij,ij->j", U, G)
+                st["yu"][a:b], st["yg"][a:b] = yt @ U, yt @ G
+            self._Ut.a, self._Ut.n = Ut, m
+            self._Gt.a, self._Gt.n = Gt, m
+            for name, v in self.views.items():
+                W = sla.solve_triangular(L, self._kern_alt(P, v), lower=True, check_finite=False)
+                self._Wv[name].set(W)
+                self._w2[name] = (W * W).sum(0)
         for s in bounded:
             self._add_bound(self._enu(s), float(s["bound_db"]), +1.0 if s["kind"] == "censored" else -1.0)
         self.samples = [dict(s) for s in used]

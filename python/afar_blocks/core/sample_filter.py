@@ -323,6 +323,16 @@ class SampleFilter:
         self.mode = mode
         return out + self._process(now=None)
 
+    @property
+    def n_pending(self) -> int:
+        """Readings waiting for telemetry after them."""
+        return self._pending.n
+
+    def expire(self) -> list[dict]:
+        """Judge every reading still waiting for telemetry now (a live system calls this when no telemetry has
+        come for a while by its own clock), without closing the open sample."""
+        return self._process(now=math.inf)
+
     def flush(self) -> list[dict]:
         """Judge every pending reading now (as if the telemetry timeout had passed) and close the open sample."""
         out = self._process(now=math.inf)
