@@ -143,9 +143,23 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
         "live": [e for e in estimates if e.get("mark") == "live"],
         "filter_counts": dict(filt.counts), "link": dict(link.counters), "mission": mission.summary(),
         "channel": channel.gaussian_equivalent(), "channel_draw": {k: float(v) for k, v in vars(channel.draw).items()},
+        "bound_model": bound_model(channel),
         "targets_sent": [list(t) for t in link.sent_targets],
         "sim_s": link.t, "wall_s": time.perf_counter() - wall0,
     }
+
+
+def bound_model(channel) -> dict:
+    """The Gaussian part of this flight's channel, for the Cramér-Rao bound: the drawn exponent, the clear
+    line-of-sight shadowing (std, correlation), the per-reading spread while moving, the rover antenna's
+    height and the antenna pattern (-depth |sin el|^sharpness). Blockage, censoring and saturation, which only
+    make the twin harder, are left out, so the bound stays a lower bound."""
+    sh, pp, ff = channel.params["shadowing"], channel.params["pattern"], channel.params["fast_fading"]
+    out = {"exponent": float(channel.draw.exponent), "sigma_s_db": float(sh["std_db"]), "corr_m": float(sh["corr_m"]),
+           "sigma_w_db": float(ff["std_db"]), "tx_h": float(channel.rover_h)}
+    if pp.get("shape") == "power":
+        out.update(pattern_depth_db=float(pp["depth_db"]), pattern_sharpness=float(pp["sharpness"]))
+    return out
 
 
 def _deliver(new, mission, store, keep):

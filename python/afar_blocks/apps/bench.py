@@ -1,0 +1,378 @@
+"""afar_bench: the localization benchmarks, against the published method, the baselines and the bound.
+
+    afar_bench offline DIR -o RESULTS.json [--md RESULTS.md]
+    afar_bench closed-loop --missions 100 -o RESULTS.json [--md RESULTS.md] [--cdf CDF.png] [--jobs 2]
+               [--strategies default,paper,lawnmower] [--iq-subset K]
+
+``offline``: every flight record in DIR (the CSV format of ../shared/data/afar-testbed, truth and takeoff from
+the ``*-flights.json`` / ``*-flight.json`` beside them) replayed through four estimators: ``max`` (the strongest
+sample), ``mle`` (log-distance maximum likelihood, exponent 2, grid search over the rover box), ``paper`` (the
+published GP on the hover samples) and ``default`` (ours), with the error at 180 s and 600 s after takeoff.
+
+``closed-loop``: N missions (fixed seeds) on the reading-level twin, the rover drawn uniformly in the rover box,
+each flown by every strategy; errors at the marks, and the Cramér-Rao bound along the path each strategy flew
+(log-distance model with the twin's exponent, shadowing std and correlation, on the measured samples up to
+the mark). Missions run in parallel over the machine's cores with joblib; ``--backend dask`` or ``ray`` (with
+``--scheduler``) sends them to a cluster through joblib's backends instead. ``--iq-subset K`` re-flies the
+first K missions of the default strategy on the IQ-level twin (pn_sounder in a real flowgraph) to show the
+reading-level results hold.
+
+Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.field import AFAR_FIELD
+
+ESTIMATORS = ("max", "mle", "paper", "default")
+STRATEGIES = ("default", "paper", "lawnmower")
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def summarize(rows, key: str, marks) -> dict:
+    """{name: {mark: {n, mean, median, p90}}} of error_m over rows grouped by ``key``."""
+    out = {}
+    for name in sorted({r[key] for r in rows}):
+        out[name] = {}
+        for mark in marks:
+            e = np.array([r["error_m"] for r in rows if r[key] == name and r["mark_s"] == mark
+                          and r["error_m"] is not None], float)
+            if e.size == 0:
+                continue
+            out[name][f"{mark:g}"] = {"n": int(e.size), "mean": float(e.mean()), "median": float(np.median(e)),
+                                      "p90": float(np.percentile(e, 90))}
+    return out
+
+
+def _md_summary(summary: dict, marks, title: str, bound: dict | None = None) -> list[str]:
+    lines = [f"**{title}**", "", "| estimator | " + " | ".join(f"mean @ {m:g} s | median @ {m:g} s" for m in marks)
+             + (" | p90 @ " + " | p90 @ ".join(f"{m:g} s" for m in marks) if any("p90" in v for s in summary.values()
+                                                                                 for v in s.values()) else "") + " |"]
+    ncol = lines[-1].count("|") - 1
+    lines.append("|" + " --- |" * ncol)
+    for name, per in summary.items():
+        cells = []
+        for m in marks:
+            v = per.get(f"{m:g}")
+            cells += ["-", "-"] if v is None else [f"{v['mean']:.1f}", f"{v['median']:.1f}"]
+        cells += [f"{per[f'{m:g}']['p90']:.1f}" if f"{m:g}" in per else "-" for m in marks]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if bound:
+        cells = []
+        for m in marks:
+            v = bound.get(f"{m:g}")
+            cells += ["-", "-"] if v is None else [f"{v['mean']:.1f}", f"{v['median']:.1f}"]
+        cells += [f"{bound[f'{m:g}']['p90']:.1f}" if f"{m:g}" in bound else "-" for m in marks]
+        lines.append("| Cramér-Rao bound (default's paths) | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
+
+
+# ------------------------------------------------------------------------------------------------ offline
+def _offline_one(path: str, marks) -> list[dict]:
+    from ..core import flightlog, offline
+    rec = flightlog.read_flight(path)
+    meta = rec.meta.get("_meta_path", "")
+    source = "emulator" if "emulator" in Path(meta).name or "emulator" in rec.name else "testbed"
+    rows = []
+    for r in offline.replay_record(rec, marks=marks, baselines=True):
+        rows.append({"flight": rec.name, "source": source, "estimator": r["preset"], "mark_s": float(r["mark_s"]),
+                     "lat": r["lat"], "lon": r["lon"], "sigma_m": r.get("sigma_m"), "error_m": r["error_m"],
+                     "n_samples": r.get("n_samples")})
+    return rows
+
+
+def run_offline(args) -> int:
+    from joblib import Parallel, delayed
+
+    from ..core import flightlog
+    marks = [float(m) for m in args.marks.split(",")]
+    paths = flightlog.list_flights(args.dir)
+    if not paths:
+        print(f"afar_bench: no flight records in {args.dir}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    per = Parallel(n_jobs=min(args.jobs, len(paths)))(delayed(_offline_one)(str(p), marks) for p in paths)
+    rows = [r for rs in per for r in rs]
+    with_truth = [r for r in rows if r["error_m"] is not None]
+    summary = {"all": summarize(with_truth, "estimator", marks)}
+    for src in sorted({r["source"] for r in with_truth}):
+        summary[src] = summarize([r for r in with_truth if r["source"] == src], "estimator", marks)
+    out = {"kind": "offline", "dir": str(args.dir), "marks_s": marks, "flights": [p.stem for p in paths],
+           "results": rows, "summary": summary, "wall_s": time.perf_counter() - t0}
+    _write_json(args.out, out)
+    md = offline_markdown(out)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text("\n".join(md) + "\n")
+    if not args.quiet:
+        print("\n".join(md))
+    return 0
+
+
+def offline_markdown(out) -> list[str]:
+    marks = out["marks_s"]
+    lines = ["| flight | " + " | ".join(f"{e} @ {m:g} s" for m in marks for e in ESTIMATORS) + " |",
+             "|" + " --- |" * (1 + len(marks) * len(ESTIMATORS))]
+    for f in out["flights"]:
+        cells = []
+        for m in marks:
+            for e in ESTIMATORS:
+                r = next((r for r in out["results"] if r["flight"] == f and r["estimator"] == e and r["mark_s"] == m),
+                         None)
+                cells.append("-" if r is None or r["error_m"] is None else f"{r['error_m']:.1f}")
+        lines.append(f"| {f} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for name, s in out["summary"].items():
+        title = {"all": "all flights", "testbed": "the real testbed flights",
+                 "emulator": "the AERPAW emulator flight"}.get(name, name)
+        lines += _md_summary({e: s[e] for e in ESTIMATORS if e in s}, marks, f"Error (m) over {title}")
+    return lines
+
+
+# ------------------------------------------------------------------------------------------------ closed loop
+def _bound_at(res: dict, mark: float) -> float:
+    """The Cramér-Rao bound (m) on the rover position from the measured samples up to ``mark`` of a mission."""
+    from ..core.bound import position_crlb
+    t0 = res["t0"] or 0.0
+    s = [x for x in res["samples"] if x.get("accepted") and x.get("kind", "measured") in ("measured", "saturated")
+         and x["t_end"] - t0 <= mark and all(math.isfinite(float(x[k])) for k in ("lat", "lon", "alt_m"))]
+    if len(s) < 4:
+        return math.inf
+    f = AFAR_FIELD.frame
+    e, n = f.to_en(np.array([x["lat"] for x in s]), np.array([x["lon"] for x in s]))
+    h = np.array([x["alt_m"] for x in s])
+    counts = np.array([max(1, int(x.get("n", 1))) for x in s])
+    te, tn = f.to_en(res["rover"]["lat"], res["rover"]["lon"])
+    bm = res["bound_model"]
+    pattern = None
+    if "pattern_depth_db" in bm:
+        depth, k = bm["pattern_depth_db"], bm["pattern_sharpness"]
+
+        def pattern(el):
+            return -depth * np.abs(np.sin(el)) ** k
+    return position_crlb(np.asarray(e), np.asarray(n), h, float(te), float(tn), exponent=bm["exponent"],
+                         sigma_s_db=bm["sigma_s_db"], corr_m=bm["corr_m"], sigma_w_db=bm["sigma_w_db"],
+                         counts=counts, tx_h=bm["tx_h"], pattern=pattern)
+
+
+def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
+    from ..core.strategies import filter_preset_for, make_strategy
+    from ..sim.runner import draw_rover, run_mission
+    rover = draw_rover(seed)
+    res = run_mission(make_strategy(strategy), rover=rover, seed=seed, filter_preset=filter_preset_for(strategy),
+                      mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9})
+    rows = []
+    from ..core.mission import mark_name
+    for mark in marks:
+        m = res["marks"].get(mark_name(mark))
+        rows.append({"mission": seed, "strategy": strategy, "mark_s": float(mark),
+                     "lat": m["lat"] if m else None, "lon": m["lon"] if m else None,
+                     "sigma_m": m.get("sigma_m") if m else None, "error_m": m["error_m"] if m else None,
+                     "crlb_m": _bound_at(res, mark), "rover_lat": rover[0], "rover_lon": rover[1],
+                     "rover_in_drone_box": res["rover_in_drone_box"], "samples": res["filter_counts"]["samples"],
+                     "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings"})
+    return rows
+
+
+def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
+    from ..sim import iq_mission  # the IQ-level twin mission (GNU Radio flowgraph)
+    return iq_mission.bench_rows(seed, strategy, marks)
+
+
+def run_closed_loop(args) -> int:
+    from joblib import Parallel, delayed, parallel_backend
+    marks = [float(m) for m in args.marks.split(",")]
+    strategies = [s for s in args.strategies.split(",") if s]
+    bad = [s for s in strategies if s not in STRATEGIES]
+    if bad:
+        print(f"afar_bench: unknown strategy {', '.join(bad)} (have {', '.join(STRATEGIES)})", file=sys.stderr)
+        return 2
+    seeds = list(range(args.seed0, args.seed0 + args.missions))
+    tasks = [(s, st) for s in seeds for st in strategies]
+    t0 = time.perf_counter()
+    backend = {"loky": None}.get(args.backend, args.backend)
+    if backend == "dask":
+        from dask.distributed import Client  # noqa: F401  (a cluster: pip install dask distributed)
+        client = Client(args.scheduler) if args.scheduler else Client()
+        print(f"afar_bench: running on {client}", file=sys.stderr)
+    elif backend == "ray":
+        import ray
+        from ray.util.joblib import register_ray
+        register_ray()
+        ray.init(address=args.scheduler or None)
+    ctx = parallel_backend(backend) if backend else _null()
+    with ctx:
+        per = Parallel(n_jobs=args.jobs, verbose=0 if args.quiet else 5)(
+            delayed(_closed_one)(s, st, marks) for s, st in tasks)
+    rows = [r for rs in per for r in rs]
+    wall = time.perf_counter() - t0
+    iq_rows = []
+    if args.iq_subset:
+        t1 = time.perf_counter()
+        iq_rows = [r for s in seeds[: args.iq_subset] for r in _iq_one(s, "default", marks)]
+        iq_wall = time.perf_counter() - t1
+    summary = summarize([r for r in rows if r["error_m"] is not None], "strategy", marks)
+    bound = {}
+    for mark in marks:
+        b = np.array([r["crlb_m"] for r in rows if r["strategy"] == "default" and r["mark_s"] == mark], float)
+        b = b[np.isfinite(b)]
+        if b.size:
+            bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),
+                                  "p90": float(np.percentile(b, 90))}
+    targets = _targets(summary, bound, marks, wall, len(seeds))
+    out = {"kind": "closed-loop", "missions": len(seeds), "seeds": seeds, "strategies": strategies,
+           "marks_s": marks, "results": rows, "summary": summary, "bound_default": bound, "targets": targets,
+           "wall_s": wall, "jobs": args.jobs, "cpus": os.cpu_count()}
+    if iq_rows:
+        out["iq_subset"] = {"results": iq_rows, "wall_s": iq_wall,
+                            "summary": summarize([r for r in iq_rows if r["error_m"] is not None], "strategy", marks),
+                            "readings_same_seeds": summarize([r for r in rows if r["strategy"] == "default"
+                                                              and r["mission"] in seeds[: args.iq_subset]],
+                                                             "strategy", marks)}
+    _write_json(args.out, out)
+    md = closed_markdown(out)
+    if args.md:
+        Path(args.md).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.md).write_text("\n".join(md) + "\n")
+    if args.cdf:
+        plot_cdf(out, args.cdf)
+    if not args.quiet:
+        print("\n".join(md))
+    return 0
+
+
+def _targets(summary, bound, marks, wall, n) -> dict:
+    d, p = summary.get("default", {}), summary.get("paper", {})
+    t = {}
+    for m in marks:
+        k = f"{m:g}"
+        if k in d and k in p:
+            t[f"mean_ratio_paper_over_default_{k}"] = p[k]["mean"] / max(d[k]["mean"], 1e-9)
+        if k in d and k in bound:
+            t[f"median_over_bound_{k}"] = d[k]["median"] / max(bound[k]["median"], 1e-9)
+        if k in d:
+            t[f"default_median_{k}"] = d[k]["median"]
+    t["wall_s_per_100_missions"] = wall * 100.0 / max(n, 1)
+    return t
+
+
+def closed_markdown(out) -> list[str]:
+    marks = out["marks_s"]
+    lines = _md_summary(out["summary"], marks, f"Closed loop on the reading-level twin: error (m) over "
+                        f"{out['missions']} missions (rover uniform in the rover box)", out.get("bound_default"))
+    t = out["targets"]
+    lines.append("| target | value |")
+    lines.append("| --- | --- |")
+    for k, v in t.items():
+        lines.append(f"| {k} | {v:.2f} |")
+    lines.append("")
+    lines.append(f"Wall time: {out['wall_s']:.0f} s for {out['missions']} missions x {len(out['strategies'])} "
+                 f"strategies on {out['jobs']} jobs ({out['cpus']} CPUs).")
+    if "iq_subset" in out:
+        iq = out["iq_subset"]
+        lines.append("")
+        lines += _md_summary({"default (IQ-level twin)": iq["summary"].get("default", {}),
+                              "default (reading-level, same seeds)": iq["readings_same_seeds"].get("default", {})},
+                             marks, f"IQ-level re-run of {len({r['mission'] for r in iq['results']})} missions")
+    return lines
+
+
+def plot_cdf(out, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    marks = out["marks_s"]
+    fig, axes = plt.subplots(1, len(marks), figsize=(6 * len(marks), 4.5), squeeze=False)
+    for ax, mark in zip(axes[0], marks):
+        for st in out["strategies"]:
+            e = np.sort([r["error_m"] for r in out["results"] if r["strategy"] == st and r["mark_s"] == mark
+                         and r["error_m"] is not None])
+            if e.size:
+                ax.step(e, np.arange(1, e.size + 1) / e.size, where="post", label=st)
+        b = np.sort([r["crlb_m"] for r in out["results"] if r["strategy"] == "default" and r["mark_s"] == mark
+                     and np.isfinite(r["crlb_m"])])
+        if b.size:
+            ax.step(b, np.arange(1, b.size + 1) / b.size, where="post", ls="--", color="k", label="CRLB (default's paths)")
+        ax.set_xscale("log")
+        ax.set_xlabel("error (m)")
+        ax.set_ylabel("fraction of missions")
+        ax.set_title(f"{mark:g} s after takeoff")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+class _null:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _write_json(path, obj):
+    from ..core.jsonlog import _jsonable
+    if not path:
+        return
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(_jsonable(obj), indent=1, allow_nan=False))
+
+
+def main(argv=None) -> int:
+    from ..core.paths import testbed_dir
+    ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    o = sub.add_parser("offline", help="every flight record of a folder through max, mle, paper and default")
+    o.add_argument("dir", nargs="?", default=None, help="folder of flight records (default: the shared testbed)")
+    o.add_argument("-o", "--out", required=True, help="RESULTS.json")
+    o.add_argument("--md", help="also write the tables as Markdown here")
+    o.add_argument("--marks", default="180,600")
+    o.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    o.add_argument("-q", "--quiet", action="store_true")
+    c = sub.add_parser("closed-loop", help="N missions on the reading-level twin, every strategy")
+    c.add_argument("--missions", type=int, default=100)
+    c.add_argument("--seed0", type=int, default=1000, help="first seed (missions use seed0 .. seed0+N-1)")
+    c.add_argument("--strategies", default=",".join(STRATEGIES))
+    c.add_argument("--marks", default="180,600")
+    c.add_argument("-o", "--out", required=True, help="RESULTS.json")
+    c.add_argument("--md", help="also write the tables as Markdown here")
+    c.add_argument("--cdf", help="write the CDF plot (PNG) here")
+    c.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (joblib)")
+    c.add_argument("--backend", default="loky", choices=("loky", "threading", "dask", "ray"),
+                   help="joblib backend: loky (this machine), or a cluster through dask or ray")
+    c.add_argument("--scheduler", default=None, help="dask scheduler / ray address for --backend dask|ray")
+    c.add_argument("--iq-subset", type=int, default=0, help="re-fly this many missions on the IQ-level twin")
+    c.add_argument("-q", "--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "offline":
+            if args.dir is None:
+                args.dir = testbed_dir()
+            return run_offline(args)
+        if args.missions < 1:
+            ap.error("--missions must be at least 1")
+        return run_closed_loop(args)
+    except KeyboardInterrupt:
+        print("afar_bench: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"afar_bench: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
