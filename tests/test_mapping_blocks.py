@@ -82,9 +82,12 @@ def test_filter_and_mapper_in_a_flowgraph(record):
     tb.msg_connect(mapper, "status", d_status, "store")
     tb.start()
     assert src.done.wait(120)
+    n_tel = sum(1 for _, kind, _ in src.events if kind == 0)
     deadline = time.time() + 120
-    while time.time() < deadline and (filt.pending() or mapper.pending()
-                                      or d_samples.num_messages() > len(mapper.samples)):
+    # wait until every message reached the filter's handlers and was handled, then the same for the mapper
+    # (its inputs: the filter's samples and the telemetry)
+    while time.time() < deadline and (filt._n_in < len(src.events) or filt.pending() or mapper.pending()
+                                      or mapper._n_in < filt.n_out + n_tel):
         time.sleep(0.05)
     tb.stop()
     tb.wait()

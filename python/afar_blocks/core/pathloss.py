@@ -12,14 +12,14 @@ physical constant of the AFAR hardware, fitted once across the four testbed flig
 
 What the records showed (bench/calibrate_radio_map.py; the four testbed flights, transmitter at its known
 position, the default filter's 1-s samples):
-- the pattern, relative to 40 degrees: 0 dB over 30..50 degrees, -4.2 dB at 60, -6.6 dB at 70 and -10.6 dB
+- the pattern, relative to 40 degrees: 0 dB over 30..50 degrees, -4.1 dB at 60, -6.5 dB at 70 and -10.4 dB
   straight overhead (the null that puts the strongest reading on a ring of radius ~h around the transmitter,
   not over it); below 20 degrees it falls too (-7.8 dB at 10 degrees: ground clutter around the rover at
   grazing angles; few samples lie below 10 degrees, so that end is the least certain). Refitted with each
   flight left out, the part above 40 degrees moves by at most 3 dB;
-- the shadowing about that mean: exponential in distance, 8.9 dB over 37 m by maximum likelihood, plus 3.6 dB
-  that decorrelates within one sample (a single exponential gives 8.8 dB over 17 m + 2.3 dB white);
-- the path-loss exponent per flight 2.3..3.9 with that pattern: an unknown per flight, with a prior.
+- the shadowing about that mean: exponential in distance, 9.1 dB over 39 m by maximum likelihood, plus 3.6 dB
+  that decorrelates within one sample (a single exponential gives 8.9 dB over 16 m + 2.2 dB white);
+- the path-loss exponent per flight 2.2..3.8 with that pattern: an unknown per flight, with a prior.
 
 Everything here is vectorised: candidates x drone positions arrays, no Python loop over either.
 """
@@ -33,7 +33,7 @@ import numpy as np
 # Elevation knots (degrees) and the AFAR pattern (dB, 0 at 40 degrees), fitted jointly on the four testbed
 # flights by bench/calibrate_radio_map.py (per-flight P0 and exponent, shared pattern, correlated shadowing).
 AFAR_PATTERN_KNOTS_DEG = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0, 90.0)
-AFAR_PATTERN_DB = (-14.75, -7.78, -1.69, 0.47, 0.0, -0.99, -4.15, -6.61, -8.71, -10.56)
+AFAR_PATTERN_DB = (-14.79, -7.89, -1.85, 0.39, 0.0, -0.94, -4.06, -6.48, -8.55, -10.4)
 LUT_DEG = 0.005
 LUT_X = 40001
 
