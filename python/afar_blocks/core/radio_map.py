@@ -143,12 +143,13 @@ def _sample_ok(s: dict) -> bool:
 
 
 def _box_grid_enu(box: Box, frame, step_m: float):
-    """A regular ENU grid over a box (nodes every step_m from its south-west corner, covering it)."""
+    """A regular ENU grid over a box, edges included, with spacing at most step_m (the box's south-west and
+    north-east corners in the frame span it)."""
     e0, n0 = frame.to_en(box.lat_min, box.lon_min)
     e1, n1 = frame.to_en(box.lat_max, box.lon_max)
-    ge = np.arange(float(e0), float(e1) + 1e-6, step_m)
-    gn = np.arange(float(n0), float(n1) + 1e-6, step_m)
-    E, N = np.meshgrid(ge, gn)
+    ne = int(math.ceil((float(e1) - float(e0)) / step_m - 1e-9)) + 1
+    nn = int(math.ceil((float(n1) - float(n0)) / step_m - 1e-9)) + 1
+    E, N = np.meshgrid(np.linspace(float(e0), float(e1), ne), np.linspace(float(n0), float(n1), nn))
     return E, N
 
 
