@@ -84,72 +84,9 @@ def _load_config(path):
 
 def plot_mark(path, preset, mark, radio_map, samples, est, truth, field):
     """One PNG: power map mu and sigma over both boxes with the path, samples, estimate and truth (and for the
-    default preset the transmitter posterior)."""
-    import warnings
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    frame = field.frame
-    panels = ["mu", "sigma"] + (["posterior"] if hasattr(radio_map, "posterior") else [])
-    warnings.filterwarnings("ignore", message="The input coordinates to pcolormesh")  # ENU of a lat/lon grid
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 5.0), constrained_layout=True)
-    mus = {v: radio_map.predict(v) for v in ("rover", "drone")}
-    vals = np.concatenate([np.ravel(mus[v][0]) for v in mus])
-    vals = vals[np.isfinite(vals)]
-    lo_hi = (np.percentile(vals, 2), np.percentile(vals, 98)) if vals.size else (None, None)
-    pe = np.array([s["lat"] for s in samples if math.isfinite(s.get("lat", math.nan))])
-    po = np.array([s["lon"] for s in samples if math.isfinite(s.get("lon", math.nan))])
-    for ax, what in zip(np.atleast_1d(axes), panels):
-        if what == "posterior":
-            post = radio_map.posterior()
-            E = radio_map.cand_e.reshape(radio_map.grid_shape)
-            N = radio_map.cand_n.reshape(radio_map.grid_shape)
-            im = ax.pcolormesh(E, N, np.log10(np.maximum(post, 1e-12)), vmin=-8, vmax=float(np.log10(post.max())),
-                               shading="auto", cmap="magma")
-            fig.colorbar(im, ax=ax, label="log10 P(transmitter here)")
-        else:
-            for v in ("rover", "drone"):
-                mu, sd = mus[v]
-                la, lo = radio_map.views[v]["lat"], radio_map.views[v]["lon"]
-                E, N = frame.to_en(la, lo)
-                z = mu if what == "mu" else sd
-                if not np.isfinite(z).any():
-                    continue
-                kw = dict(vmin=lo_hi[0], vmax=lo_hi[1]) if what == "mu" and lo_hi[0] is not None else {}
-                im = ax.pcolormesh(E, N, z, shading="auto", cmap="viridis" if what == "mu" else "cividis", **kw)
-            fig.colorbar(im, ax=ax, label="power mu (dB)" if what == "mu" else "power sigma (dB)")
-        for box, style in ((field.drone_box, "w-"), (field.rover_box, "w--")):
-            ring = np.array(box.polygon())
-            be, bn = frame.to_en(ring[:, 0], ring[:, 1])
-            ax.plot(be, bn, style, lw=1.0)
-        if pe.size:
-            se, sn = frame.to_en(pe, po)
-            ax.plot(se, sn, "-", color="0.85", lw=0.6)
-            kinds = [s.get("kind", "measured") for s in samples if math.isfinite(s.get("lat", math.nan))]
-            cens = np.array([k == "censored" for k in kinds])
-            acc = np.array([k in ("measured", "saturated") for k in kinds])
-            if acc.any():
-                ax.scatter(se[acc], sn[acc], s=5, c="k", label="samples")
-            if cens.any():
-                ax.scatter(se[cens], sn[cens], s=8, marker="x", c="r", lw=0.6, label="pilot lost")
-        ee, en = frame.to_en(est["lat"], est["lon"])
-        ax.plot(ee, en, "P", color="m", ms=11, mec="w", label="estimate")
-        if est.get("sigma_m") and math.isfinite(est["sigma_m"]):
-            a = np.linspace(0, 2 * np.pi, 100)
-            ax.plot(ee + est["sigma_m"] * np.cos(a), en + est["sigma_m"] * np.sin(a), "m:", lw=1)
-        if truth is not None:
-            te, tn = frame.to_en(*truth)
-            ax.plot(te, tn, "*", color="r", ms=14, mec="w", label="truth")
-        ax.set_aspect("equal")
-        ax.set_xlabel("east (m)")
-        ax.set_ylabel("north (m)")
-        ax.set_title(f"{preset}, {mark:.0f} s: {what}")
-    np.atleast_1d(axes)[0].legend(loc="lower left", fontsize=7)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    default preset the transmitter posterior). The drawing is shared with afar_sim (apps/plots.py)."""
+    from .plots import map_layers, plot_map
+    plot_map(path, f"{preset}, {mark:.0f} s", field, map_layers(radio_map), samples, est, truth)
 
 
 def main(argv=None) -> int:
