@@ -194,7 +194,9 @@ class Mission:
         self.samples_in += 1
         if sample.get("accepted"):
             self.samples_accepted += 1
-        self._log({"kind": "sample", "t_mission": self._tm(), **sample})
+        # the sample's own "kind" (measured, censored, ...) must not overwrite the record's
+        rec = {k: v for k, v in sample.items() if k != "kind"}
+        self._log({"kind": "sample", "t_mission": self._tm(), "sample_kind": sample.get("kind"), **rec})
         try:
             self.strategy.add_sample(sample)
         except Exception as exc:  # a failed map update: keep the last good one
@@ -512,7 +514,9 @@ class Mission:
             if kind == "takeoff":
                 self.t0 = float(rec["t0"])
             elif kind == "sample":
-                s = {k: v for k, v in rec.items() if k not in ("kind", "t_mission")}
+                s = {k: v for k, v in rec.items() if k not in ("kind", "t_mission", "sample_kind")}
+                if rec.get("sample_kind") is not None:
+                    s["kind"] = rec["sample_kind"]
                 self.samples_in += 1
                 self.samples_accepted += bool(s.get("accepted"))
                 try:
