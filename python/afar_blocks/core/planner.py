@@ -69,6 +69,7 @@ class PlannerConfig:
     aux_rejects: int = 10
     # default
     n_particles: int = 100
+    particle_temper: float = 1.0        # draw the particles from posterior^(1/temper): > 1 explores more
     target_stride: int = 2              # every k-th node of the map's drone grid is a candidate target
     min_step_m: float = 15.0
     horizon_m: float = 100.0            # a farther target is cut to this distance along its direction
@@ -335,7 +336,7 @@ class InfoPlanner(Planner):
         v = radio_map.views["drone"]
         alt = self.alt_m if alt_m is None else alt_m
         nodes = np.arange(v["e"].size) if nodes is None else nodes
-        parts = radio_map.particles(self.cfg.n_particles)
+        parts = radio_map.particles(self.cfg.n_particles, self.cfg.particle_temper)
         mean, coef_var, var = radio_map.predict_particles_view("drone", alt, parts, nodes)
         w = parts["w"][:, None]
         m = (w * mean).sum(0)

@@ -497,12 +497,14 @@ class PhysicsRadioMap:
                 "exponent_sd": float(math.sqrt(max(self._cov[k, 1, 1], 0.0))),
                 "n_measured": self._L.n, "n_bounds": self._B.n, "preset": self.preset}
 
-    def particles(self, k: int = 200):
+    def particles(self, k: int = 200, temper: float = 1.0):
         """k candidates drawn from the posterior by systematic resampling (deterministic: strata midpoints), so
         that a broad posterior gives spread particles and a sharp one repeats its mode: dict of e, n, weight
-        (multiplicity / k), beta (m x 3), cov (m x 3 x 3), index, for the m distinct candidates drawn."""
+        (multiplicity / k), beta (m x 3), cov (m x 3 x 3), index, for the m distinct candidates drawn.
+        ``temper`` > 1 draws from the posterior to the power 1/temper (broader: alternatives the data have not
+        quite ruled out keep some particles)."""
         ll, beta = self.log_posterior()
-        w = np.exp(ll - ll.max())
+        w = np.exp((ll - ll.max()) / max(float(temper), 1e-9))
         cdf = np.cumsum(w)
         cdf /= cdf[-1]
         picks = np.searchsorted(cdf, (np.arange(k) + 0.5) / k)
