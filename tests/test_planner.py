@@ -157,7 +157,7 @@ class _TightPosterior:
         self.pn = np.r_[tx[1], tx[1] + 3 * np.sin(a)]
         self.n_measured = 1
 
-    def particles(self, k):
+    def particles(self, k, temper=1.0):
         m = self.pe.size
         beta = np.tile([60.0, 2.6, 1.0], (m, 1))
         return {"e": self.pe, "n": self.pn, "w": np.full(m, 1 / m), "beta": beta, "cov": np.zeros((m, 3, 3)),
