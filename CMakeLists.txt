@@ -9,7 +9,7 @@ if(NOT PYTHON_EXECUTABLE AND EXISTS /usr/bin/python3)
 endif()
 
 list(INSERT CMAKE_MODULE_PATH 0 ${PROJECT_SOURCE_DIR}/cmake/Modules)
-find_package(Gnuradio 3.10 REQUIRED COMPONENTS blocks digital filter analog)
+find_package(Gnuradio "3.10" REQUIRED)   # Python-only package: the runtime is all we link against
 include(GrPlatform)   # GR_PKG_DATA_DIR, LIB_SUFFIX
 include(GrPython)     # GR_PYTHON_INSTALL, GR_PYTHON_DIR
 include(GrMiscUtils)
