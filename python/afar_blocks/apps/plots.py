@@ -11,28 +11,7 @@ import math
 
 import numpy as np
 
-
-def map_layers(radio_map) -> dict | None:
-    """The arrays a picture needs from a radio map (``predict(view)`` -> (mu, sigma) on ``views[view]``'s
-    lat/lon grid; optional ``posterior()`` on ``cand_e``/``cand_n``/``grid_shape``), or None without a map."""
-    if radio_map is None or not hasattr(radio_map, "predict") or not hasattr(radio_map, "views"):
-        return None
-    views = {}
-    for v in ("rover", "drone"):
-        if v not in radio_map.views:
-            continue
-        pred = radio_map.predict(v)
-        if pred is None:
-            continue
-        mu, sd = pred[0], pred[1]
-        views[v] = {"lat": np.asarray(radio_map.views[v]["lat"], float), "lon": np.asarray(radio_map.views[v]["lon"], float),
-                    "mu": np.array(mu, float), "sigma": np.array(sd, float)}
-    post = None
-    if hasattr(radio_map, "posterior"):
-        post = {"e": np.asarray(radio_map.cand_e, float).reshape(radio_map.grid_shape),
-                "n": np.asarray(radio_map.cand_n, float).reshape(radio_map.grid_shape),
-                "p": np.array(radio_map.posterior(), float)}
-    return {"views": views, "posterior": post}
+from ..core.mission_record import map_layers  # noqa: F401 - re-exported for the apps
 
 
 def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
@@ -110,7 +89,9 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
         ax.set_aspect("equal")
         ax.set_xlabel("east (m)")
         ax.set_ylabel("north (m)")
-        ax.set_title(f"{title}: {what}" if what != "field" else title)
+        ax.set_title({"mu": "power map: mean", "sigma": "power map: standard deviation",
+                      "posterior": "transmitter posterior", "field": "path and samples"}[what], fontsize=10)
+    fig.suptitle(title, fontsize=11)
     np.atleast_1d(axes)[0].legend(loc="lower left", fontsize=7)
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -303,6 +303,44 @@ class VehicleSim:
             for _ in range(int(count)):
                 self._inject[int(command)].append(int(result))
 
+    def set_state(self, lat: float, lon: float, alt_m: float, heading_deg: float = 0.0, *, mode: str = "GUIDED",
+                  armed: bool | None = None) -> VehicleState:
+        """Put the vehicle at (lat, lon, alt_m above home) facing ``heading_deg``, at rest, in ``mode``: airborne
+        (armed, holding that position) when ``alt_m`` > 0.5 m, else landed (disarmed unless ``armed``). For a
+        mission resumed from its log. Only before :meth:`start` (or on a vehicle stepped offline)."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("set_state() is for a vehicle that is not started")
+        vals = (lat, lon, alt_m, heading_deg)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
+            raise ValueError(f"set_state needs finite lat, lon, alt_m, heading_deg, got {vals}")
+        code = {v: k for k, v in MODE_NAMES.items()}.get(str(mode).upper())
+        if code is None:
+            raise ValueError(f"unknown mode {mode!r} (one of {', '.join(MODE_NAMES.values())})")
+        with self._lock:
+            self._e = (float(lon) - self.home[1]) * self._m_lon
+            self._n = (float(lat) - self.home[0]) * self._m_lat
+            self._u = max(0.0, float(alt_m))
+            self._ve = self._vn = self._vu = self._ae = self._an = 0.0
+            self._yaw = float(heading_deg) % 360.0
+            self._yaw_target = None
+            self._face_target = False
+            self._takeoff_alt = None
+            self._rtl_phase = None
+            self._mode = code
+            airborne = self._u > 0.5
+            self._landed = not airborne
+            self._armed = bool(airborne if armed is None else armed)
+            self._arm_t = self._tb if self._armed else None
+            self._target = (self._e, self._n, self._u) if airborne else None
+            if code == RTL:
+                self._rtl_phase = "climb"
+                self._rtl_alt_now = max(self._u, self.params.rtl_alt)
+            self._history.clear()
+            self._history.append((self._t_clock, self._e, self._n, self._u, 0.0, 0.0, 0.0, self._yaw, 0.0, 0.0,
+                                  (self._armed, MODE_NAMES[code], code, self._landed, 3 if self._gps_ok() else 1,
+                                   self._battery_pct(), self._voltage())))
+            return self._state_locked()
+
     def state(self) -> VehicleState:
         """The true state now (thread-safe)."""
         with self._lock:
