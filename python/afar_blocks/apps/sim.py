@@ -311,6 +311,10 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
     events = queue.Queue()
     if resume is not None:
         rec.restore(records)
+        # first in the continuation (the mission's own "resumed" record follows when it is rebuilt)
+        rec.write({"kind": "resume", "t": resume["t"], "from_log": str(Path(args.resume).resolve()),
+                   "t_mission": resume["t_mission"], "argv": sys.argv[1:], "started_unix": time.time(),
+                   "pid": os.getpid()})
 
     def make(endpoint):
         return IqMission(rover=s["rover"], seed=s["seed"], preset=s["preset"], config=s["config"], recorder=rec,
@@ -326,10 +330,6 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
         tb = make("tcp://127.0.0.1:*")  # the default port is taken (another mission?): any free one
     if resume is None:
         rec.write(_run_record(args, s, tb.now()))
-    else:
-        rec.write({"kind": "resume", "t": tb.now(), "from_log": str(Path(args.resume).resolve()),
-                   "t_mission": resume["t_mission"], "argv": sys.argv[1:], "started_unix": time.time(),
-                   "pid": os.getpid()})
     where = f"; autopilot {args.autopilot}" if args.autopilot else f"; vehicle emulator on {tb.chain.bridge.core.connection}"
     _header(pr, s, rec.out, where + (f"; ZMQ {tb.chain.endpoint}" if tb.chain.endpoint else ""))
     if resume is not None:
