@@ -1,12 +1,24 @@
-"""afar_rx_usrp: the drone's receiver, headless: a USRP B210 through the PN sounder, readings live.
+"""afar_rx_usrp: the drone's receiver, headless: a USRP B210 through the PN sounder, readings live; with
+``--autopilot`` the whole mission for the real drone.
 
     afar_rx_usrp [--args type=b200] [--freq 3.24e9] [--gain 40] [--samp-rate 2e6] [--csv READINGS.csv]
                  [--publish tcp://127.0.0.1:5557] [--quiet] [--duration S]
+    afar_rx_usrp --autopilot /dev/ttyACM0:921600 [--preset default] [--config FILE] [--out DIR]
+                 [--zmq tcp://127.0.0.1:5556] [--dry-run] [...]
 
 Every PN period (32.76 ms) gives one reading, printed on stdout (unless --quiet), appended to --csv, and
 published as JSON on a ZMQ PUB socket (topic ``meas``, loopback unless --allow-remote) with --publish. The
 USRP's clock is set to the host's UNIX time at start, so the readings' ``t`` (from the rx_time tags) is UNIX time.
 Ctrl-C stops cleanly.
+
+The mission (``--autopilot CONNECTION``, the flight controller's MAVLink: a serial device, ``udpin:...`` or
+``tcp:...``): the readings go through sample_filter to mission_control, which flies the drone through
+mavlink_bridge (GUIDED, arm, take-off, the search, estimates at 180 s and 600 s after takeoff, RTL), every
+target through the geofence; all on the host's UNIX time, which the USRP's rx_time tags carry too. The mission
+log, readings, samples, estimates, path and map PNGs go to ``--out`` (afar_blocks.core.mission_record), and
+status, samples, estimates, maps and telemetry are published on ``--zmq`` for afar_monitor. ``--dry-run``
+builds all of it and connects to the autopilot (telemetry, the map from a pilot's own flight), but sends no
+command and no target: what the mission would have sent is logged (``dry_run`` records) and printed.
 
 For other programs: :class:`RxUsrp` is a ``gr.top_block`` whose pieces are methods, so that a subclass can swap
 the source (``make_source``; the tests put a file source in place of the B210) or add to what hangs off the
@@ -15,11 +27,15 @@ mission will connect its blocks there).
 """
 from __future__ import annotations
 
-import argparse
-import sys
-import time
+import os
 
-from gnuradio import blocks, gr
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # OpenBLAS's spinning workers only steal the flowgraph's CPU
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+from gnuradio import blocks, gr  # noqa: E402
 
 PROG = "afar_rx_usrp"
 
@@ -40,11 +56,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-remote", action="store_true", help="allow --publish beyond loopback")
     p.add_argument("-q", "--quiet", action="store_true", help="do not print the readings")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    m = p.add_argument_group("the mission (with --autopilot)")
+    m.add_argument("--autopilot", metavar="CONNECTION", default=None,
+                   help="fly the mission: MAVLink to the flight controller (/dev/ttyACM0:921600, udpin:0.0.0.0:14550, "
+                        "tcp:HOST:PORT)")
+    m.add_argument("--dry-run", action="store_true",
+                   help="build everything and connect to the autopilot, but send no command and no target")
+    m.add_argument("--preset", choices=("default", "paper", "lawnmower"), default="default", help="search strategy")
+    m.add_argument("--config", metavar="FILE", default=None,
+                   help="JSON/TOML sections overriding any parameter: mission, strategy, map, planner, filter")
+    m.add_argument("-o", "--out", metavar="DIR", default="out/flight",
+                   help="mission log, readings, samples, estimates, path, maps")
+    m.add_argument("--zmq", default="tcp://127.0.0.1:5556", metavar="ENDPOINT",
+                   help="publish status, samples, estimates, maps, telemetry for afar_monitor ('none': off)")
     return p
 
 
 class RxUsrp(gr.top_block):
     """The receive flowgraph: ``make_source()`` -> ``build_receive_chain()`` -> ``build_outputs()``."""
+
+    stream_start_time = 0.0  # time of the first sample when the source has no rx_time tags (a file, say)
 
     def __init__(self, options, print_file=sys.stdout):
         gr.top_block.__init__(self, "afar_rx_usrp")
@@ -53,6 +84,9 @@ class RxUsrp(gr.top_block):
         self.source = self.make_source()
         self.sounder, self.meas_port = self.build_receive_chain(self.source)
         self.readings = self.build_outputs(self.sounder, self.meas_port)
+        self.mission = None
+        if getattr(options, "autopilot", None):
+            self.mission = self.build_mission(self.sounder, self.meas_port)
 
     def make_source(self):
         """The B210: complex64 at samp_rate, its time set to the host's UNIX time (so rx_time tags are UNIX)."""
@@ -75,7 +109,8 @@ class RxUsrp(gr.top_block):
         from .. import pn_sounder
         o = self.options
         rx_gain = o.gain if o.rx_gain_db is None else o.rx_gain_db
-        snd = pn_sounder(samp_rate=o.samp_rate, rx_gain_db=rx_gain, max_cfo_hz=o.max_cfo_hz)
+        snd = pn_sounder(samp_rate=o.samp_rate, rx_gain_db=rx_gain, max_cfo_hz=o.max_cfo_hz,
+                         start_time=self.stream_start_time)
         self.connect(source, snd)
         self.connect((snd, 0), blocks.null_sink(gr.sizeof_float))
         self.connect((snd, 1), blocks.null_sink(gr.sizeof_float))
@@ -94,19 +129,79 @@ class RxUsrp(gr.top_block):
             self.msg_connect(block, port, self.publisher, "meas")
         return sink
 
+    def build_mission(self, block, port):
+        """sample_filter -> mission_control -> mavlink_bridge (--autopilot) on the host's UNIX time, with the
+        mission's files in --out and its ZMQ publisher; --dry-run keeps targets and commands off the link."""
+        import queue
 
-def main(argv=None) -> int:
+        from ..core.clock import WallClock
+        from ..core.mission import config_from_file
+        from ..core.mission_record import MissionRecorder
+        from .iq_mission import MissionChain
+        o = self.options
+        cfg = config_from_file(o.config) if o.config else {}
+        self.clock = WallClock(t0=time.time())  # UNIX time, as the B210's rx_time tags (set_time_now)
+        self.recorder = MissionRecorder(o.out, append=False, readings=True,
+                                        label=f"afar_rx_usrp {o.preset}{' (dry run)' if o.dry_run else ''}")
+        self.events = queue.Queue()
+        zmq = None if str(o.zmq).lower() in ("none", "", "off") else o.zmq
+        chain = MissionChain(self, block, port, connection=o.autopilot, clock=self.clock, preset=o.preset,
+                             config=cfg, recorder=self.recorder, zmq=zmq, allow_remote=o.allow_remote,
+                             events=self.events, dry_run=o.dry_run)
+        self.recorder.write({"kind": "run", "t": self.clock.now(), "level": "usrp", "preset": o.preset,
+                             "config": cfg, "autopilot": o.autopilot, "dry_run": bool(o.dry_run),
+                             "args": o.args, "freq": o.freq, "gain": o.gain, "samp_rate": o.samp_rate,
+                             "argv": sys.argv[1:], "started_unix": time.time()})
+        return chain
+
+
+def main(argv=None, flowgraph=None) -> int:
+    """The app; ``flowgraph`` (a RxUsrp subclass) is for the tests, which put a file in place of the B210."""
     options = build_parser().parse_args(argv)
     from .sounder_io import run
+    if options.dry_run and not options.autopilot:
+        print(f"{PROG}: error: --dry-run needs --autopilot (it is the mission's dry run)", file=sys.stderr)
+        return 2
     try:
-        tb = RxUsrp(options)
+        tb = (flowgraph or RxUsrp)(options)
     except (RuntimeError, ValueError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
     print(f"{PROG}: receiving at {options.freq / 1e9:.6f} GHz, {options.samp_rate:g} S/s, gain {options.gain:g} dB"
           f"{'; publishing on ' + tb.publisher.endpoint if tb.publisher else ''}; Ctrl-C stops", file=sys.stderr)
-    run(tb, duration=options.duration)
+    progress = None
+    if tb.mission is not None:
+        ch = tb.mission
+        print(f"{PROG}: mission ({options.preset}) with the autopilot at {options.autopilot}"
+              f"{' - DRY RUN: no command or target will be sent' if options.dry_run else ''}; files in "
+              f"{tb.recorder.out}{'; ZMQ ' + ch.endpoint if ch.endpoint else ''}", file=sys.stderr)
+
+        def progress():
+            from .plots import plot_map
+            while not tb.events.empty():
+                kind, msg = tb.events.get_nowait()
+                if kind in ("target", "command") and options.dry_run:
+                    print(f"{PROG}: dry run, not sent: {kind} {msg}", file=sys.stderr)
+                elif kind == "estimate" and msg.get("mark") != "live":
+                    print(f"{PROG}: ESTIMATE at the {msg['mark']} mark: {msg['lat']:.6f}, {msg['lon']:.6f} "
+                          f"sigma {msg.get('sigma_m', float('nan')):.1f} m", file=sys.stderr)
+                elif kind == "mission_status" and msg.get("event") in ("phase", "takeoff", "error"):
+                    print(f"{PROG}: mission: {msg.get('detail')}", file=sys.stderr)
+                elif kind == "bridge_status" and msg.get("event") in ("link", "gps", "statustext"):
+                    print(f"{PROG}: autopilot: {msg.get('detail') or msg.get('text')}", file=sys.stderr)
+            for p in tb.recorder.draw_pending(plot_map):
+                print(f"{PROG}: wrote {p}", file=sys.stderr)
+    run(tb, duration=options.duration, progress=progress, every=0.5)
     tb.readings.close()
+    if tb.mission is not None:
+        from .plots import plot_map
+        progress()
+        m = tb.mission.mission
+        tb.recorder.write({"kind": "end", "t": tb.clock.now(), "done": m.done, "phase": m.phase})
+        res = tb.recorder.finish(dict(m.summary(), dry_run=bool(options.dry_run),
+                                      would_send=len(tb.mission.would_send)), plot_map=plot_map)
+        print(f"{PROG}: mission {m.phase}, {m.samples_in} samples ({m.samples_accepted} accepted), marks "
+              f"{', '.join(e['mark'] for e in res['marks']) or 'none'}; files in {res['out']}", file=sys.stderr)
     s = tb.sounder
     print(f"{PROG}: {tb.readings.count} readings ({tb.readings.detected} with the pilot), {s.bad_samples()} bad "
           f"samples, {s.dropped_periods()} periods without a reading", file=sys.stderr)
