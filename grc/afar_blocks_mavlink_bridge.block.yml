@@ -114,6 +114,12 @@ parameters:
   dtype: string
   default: ''
   category: Link
+- id: clock
+  label: Mission Clock (None = wall clock)
+  dtype: raw
+  default: None
+  hide: part
+  category: Link
 
 inputs:
 - domain: message
@@ -134,7 +140,7 @@ outputs:
 templates:
   imports: import afar_blocks
   make: |-
-    afar_blocks.mavlink_bridge(connection=${connection}, source_system=${source_system}, source_component=${source_component}, target_system=${target_system}, target_component=${target_component}, telemetry_hz=${telemetry_hz}, lat_min=${lat_min}, lat_max=${lat_max}, lon_min=${lon_min}, lon_max=${lon_max}, margin_m=${margin_m}, alt_min_m=${alt_min_m}, alt_max_m=${alt_max_m}, speed_cap_mps=${speed_cap_mps}, on_violation=${on_violation}, hold_mode=${hold_mode}, signing_key=${signing_key}, heartbeat_timeout_s=${heartbeat_timeout_s}, command_timeout_s=${command_timeout_s}, command_tries=${command_tries}, baud=${baud}, log_path=${log_path})
+    afar_blocks.mavlink_bridge(connection=${connection}, source_system=${source_system}, source_component=${source_component}, target_system=${target_system}, target_component=${target_component}, telemetry_hz=${telemetry_hz}, lat_min=${lat_min}, lat_max=${lat_max}, lon_min=${lon_min}, lon_max=${lon_max}, margin_m=${margin_m}, alt_min_m=${alt_min_m}, alt_max_m=${alt_max_m}, speed_cap_mps=${speed_cap_mps}, on_violation=${on_violation}, hold_mode=${hold_mode}, signing_key=${signing_key}, heartbeat_timeout_s=${heartbeat_timeout_s}, command_timeout_s=${command_timeout_s}, command_tries=${command_tries}, baud=${baud}, log_path=${log_path}, clock=${clock})
 
 documentation: |-
   MAVLink 2 bridge to an ArduPilot Copter in GUIDED mode (pymavlink, ardupilotmega dialect).

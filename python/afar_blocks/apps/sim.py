@@ -277,7 +277,7 @@ def _run(args) -> int:
                           label=f"afar_sim {s['preset']} seed {s['seed']}")
     pr = Printer(args.quiet, truth=s["rover"])
     if replaced:
-        pr.line(f"{PROG}: replacing the earlier mission in {out}")
+        pr.line(f"{PROG}: replacing the earlier mission in {out}", always=True)
     try:
         if s["level"] == "readings":
             return _run_readings(args, s, rec, pr)
