@@ -8,6 +8,8 @@ import signal
 import subprocess
 import time
 
+import psutil
+
 from afar_blocks.core.geodesy import distance_m
 from afar_blocks.core.jsonlog import read_jsonl
 
@@ -40,8 +42,12 @@ def test_sigkill_then_resume(tmp_path, repo, venv_python):
             time.sleep(0.2)
         else:
             raise AssertionError("the mission did not get to 50 s in time")
+        children = psutil.Process(proc.pid).children(recursive=True)  # the sounder's process
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
+        # nothing is left behind: the sounder's process goes with its parent, however the parent went
+        gone, alive = psutil.wait_procs(children, timeout=10)
+        assert children and not alive, alive
     finally:
         if proc.poll() is None:
             proc.kill()

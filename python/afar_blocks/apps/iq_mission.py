@@ -18,6 +18,10 @@ With ``autopilot=CONNECTION`` there is no emulator: the bridge flies an external
 SITL) and takes the mission clock from it (``clock="vehicle"``); the twin then follows telemetry and is paced
 by it.
 
+The sounder runs in a process of its own (apps/sounder_process.py: samples and readings over private ipc://
+ZMQ sockets), so that the twin and the sounder do not take turns on Python's GIL: both cores work
+(``sounder_process=False`` keeps everything in one process).
+
 Faults (:func:`~afar_blocks.core.mission_record.parse_fault` dicts, times after takeoff) are injected from a
 thread that sleeps on the mission clock: GPS dropout (VehicleSim.gps_dropout), link down
 (VehicleSim.pause/resume), an interference burst and a stream gap (twin_source's hooks, placed a second ahead).
@@ -196,7 +200,7 @@ class IqMission(gr.top_block):
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),
                  speedup: float = 0.0, resume: dict | None = None, resume_records=None,
                  events: queue.Queue | None = None, field=AFAR_FIELD, chunk: int = TWIN_CHUNK,
-                 connect_timeout_s: float = 30.0):
+                 connect_timeout_s: float = 30.0, sounder_process: bool = True):
         gr.top_block.__init__(self, "afar_sim_iq")
         from ..sim.vehicle import VehicleSim
         cfg = dict(config or {})
@@ -205,6 +209,8 @@ class IqMission(gr.top_block):
         self.events = events if events is not None else queue.Queue()
         self.faults = sorted((dict(f) for f in faults), key=lambda f: f["t"])
         self.external = bool(autopilot)
+        self.sounder_process = bool(sounder_process)
+        self.sounder = None
         if self.external and any(f["kind"] in ("gps_dropout", "link_down") for f in self.faults):
             raise ValueError("GPS dropout and link-down faults need the built-in vehicle emulator, not --autopilot")
         pos = (resume or {}).get("position")
@@ -234,6 +240,8 @@ class IqMission(gr.top_block):
         except BaseException:
             if self.vehicle is not None:
                 self.vehicle.stop()
+            if self.sounder_process and self.sounder is not None:
+                self.sounder.close()
             raise
         self._fault_thread = None
         self._stop_faults = threading.Event()
@@ -253,17 +261,24 @@ class IqMission(gr.top_block):
         self.twin.set_min_output_buffer(4 * int(chunk))
         self.twin.logger.set_level(lvl)
         self.twin.set_min_noutput_items(int(chunk))
-        self.sounder = pn_sounder(samp_rate=SAMP_RATE)
-        self._nulls = [blocks.null_sink(gr.sizeof_float), blocks.null_sink(gr.sizeof_float)]
-        self.connect(self.twin, self.sounder)
-        self.connect((self.sounder, 0), self._nulls[0])
-        self.connect((self.sounder, 1), self._nulls[1])
+        if self.sounder_process:
+            from .sounder_process import RemoteSounder
+            self.sounder = RemoteSounder(samp_rate=SAMP_RATE)  # the other core
+            self.connect(self.twin, self.sounder)
+            meas_block = self.sounder.meas_block
+        else:
+            self.sounder = pn_sounder(samp_rate=SAMP_RATE)
+            self._nulls = [blocks.null_sink(gr.sizeof_float), blocks.null_sink(gr.sizeof_float)]
+            self.connect(self.twin, self.sounder)
+            self.connect((self.sounder, 0), self._nulls[0])
+            self.connect((self.sounder, 1), self._nulls[1])
+            meas_block = self.sounder
         strategy = make_strategy(preset, cfg, field=field, background=True)
         mission = Mission(strategy, MissionConfig.from_dict(cfg.get("mission")), field=field,
                           log=None if recorder is None else recorder.log)
         if resume_records:
             mission.restore(resume_records)
-        self.chain = MissionChain(self, self.sounder, "meas", connection=connection, clock=mission_clock,
+        self.chain = MissionChain(self, meas_block, "meas", connection=connection, clock=mission_clock,
                                   preset=preset, config=cfg, recorder=recorder, zmq=zmq, allow_remote=allow_remote,
                                   events=self.events, field=field, mission=mission, strategy=strategy)
         self.msg_connect(self.chain.bridge, "telemetry", self.twin, "telemetry")
@@ -339,6 +354,8 @@ class IqMission(gr.top_block):
             self.vehicle.stop()
         if self._fault_thread is not None:
             self._fault_thread.join(2.0)
+        if self.sounder_process:
+            self.sounder.close()
 
     def _sleep_until(self, t) -> bool:
         clk = self.mission_clock

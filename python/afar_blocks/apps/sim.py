@@ -84,6 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="LOG", default=None, help="continue the mission of this mission.jsonl")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T[:S[:INR_DB]]",
                    help="inject a fault at T s after takeoff (repeatable; see below)")
+    p.add_argument("--one-process", action="store_true",
+                   help="keep the sounder in this process (by default it runs in a child process, on the other core)")
     p.add_argument("-q", "--quiet", action="store_true", help="only the marks and the summary")
     return p
 
@@ -321,7 +323,8 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
                          zmq=endpoint, allow_remote=args.allow_remote, autopilot=args.autopilot,
                          faults=[f for f in s["faults"] if resume is None or resume.get("t_mission") is None
                                  or f["t"] > resume["t_mission"]],
-                         speedup=args.speedup, resume=resume, resume_records=records, events=events)
+                         speedup=args.speedup, resume=resume, resume_records=records, events=events,
+                         sounder_process=not args.one_process)
     try:
         tb = make(zmq)
     except ValueError as exc:
