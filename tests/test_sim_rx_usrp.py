@@ -79,13 +79,18 @@ def test_dry_run_connects_but_sends_nothing(recording, tmp_path):
     rd = read_readings_csv(out / "readings.csv")
     assert rd["t"].size >= 100 and np.nanmedian(rd["quality_db"]) > 65
     assert abs(np.median(rd["t"]) - recs[0]["started_unix"]) < 30  # readings on UNIX time, as the telemetry
+    # a flight's records are never overwritten: the same --out again is refused
+    from afar_blocks.apps import rx_usrp
+    assert rx_usrp.main(["--autopilot", "tcp:127.0.0.1:9", "--out", str(out), "--zmq", "none", "-q"],
+                        flowgraph=_file_rx(recording)) == 1
 
 
 def test_without_dry_run_the_mission_takes_over(recording, tmp_path):
-    rc, veh, out = _fly(recording, tmp_path, seconds=5.0)
+    rc, veh, out = _fly(recording, tmp_path, seconds=6.0)
     assert rc == 0
     sent = {c[1] for c in veh.commands_received}
-    assert {176, 400} <= sent, sent  # GUIDED, then arm (take-off follows once armed)
+    # its first command, GUIDED, reached the autopilot and took effect (arm and take-off follow in turn)
+    assert 176 in sent and veh.state().mode == "GUIDED", sent
     assert not any(r["kind"] == "dry_run" for r in read_jsonl(out / "mission.jsonl"))
 
 

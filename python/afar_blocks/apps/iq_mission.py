@@ -194,7 +194,8 @@ class IqMission(gr.top_block):
     ``recorder``: a MissionRecorder (or None); ``zmq``: a loopback endpoint or None; ``autopilot``: an external
     MAVLink connection instead of the emulator; ``faults``: fault dicts; ``speedup``: cap on the speed
     (x real time, 0 = none); ``resume``: the :func:`~afar_blocks.core.mission_record.resume_point` of a log whose
-    records ``resume_records`` the mission continues from; ``events``: queue for the app."""
+    records ``resume_records`` the mission continues from; ``events``: queue for the app; ``sounder_process``:
+    the sounder in a child process (default) or in this one."""
 
     def __init__(self, *, rover, seed: int = 1, preset: str = "default", config: dict | None = None, recorder=None,
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),

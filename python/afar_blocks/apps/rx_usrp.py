@@ -140,6 +140,9 @@ class RxUsrp(gr.top_block):
         from .iq_mission import MissionChain
         o = self.options
         cfg = config_from_file(o.config) if o.config else {}
+        from pathlib import Path
+        if (Path(o.out) / "mission.jsonl").exists():  # a flight's records are never overwritten
+            raise ValueError(f"{o.out} already holds a mission (mission.jsonl): choose another --out")
         self.clock = WallClock(t0=time.time())  # UNIX time, as the B210's rx_time tags (set_time_now)
         self.recorder = MissionRecorder(o.out, append=False, readings=True,
                                         label=f"afar_rx_usrp {o.preset}{' (dry run)' if o.dry_run else ''}")

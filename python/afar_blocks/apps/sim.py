@@ -35,7 +35,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import math  # noqa: E402
 import queue  # noqa: E402
 import shutil  # noqa: E402
@@ -123,9 +122,20 @@ class Printer:
         self.progress.end()
         print(text, file=self.out, flush=True)
 
-    def event(self, kind, msg):
+    t0 = None  # takeoff on the mission clock, once known
+
+    def _stamp(self, msg) -> str:
+        """[mission time] of an event: its own t_mission, or its clock time t less the takeoff time."""
         tm = msg.get("t_mission")
-        tms = f"{tm:7.1f} s" if isinstance(tm, (int, float)) and math.isfinite(tm) else "      - "
+        if not (isinstance(tm, (int, float)) and math.isfinite(tm)):
+            t = msg.get("t")
+            tm = t - self.t0 if self.t0 is not None and isinstance(t, (int, float)) and math.isfinite(t) else None
+        return f"{tm + 0.0:7.1f} s" if tm is not None else "on ground"
+
+    def event(self, kind, msg):
+        if kind == "mission_status" and msg.get("event") == "takeoff" and isinstance(msg.get("t"), (int, float)):
+            self.t0 = float(msg["t"])
+        tms = self._stamp(msg)
         if kind == "mission_status":
             ev = msg.get("event")
             if ev == "phase":
@@ -139,13 +149,11 @@ class Printer:
         elif kind == "bridge_status":
             ev = msg.get("event")
             if ev == "link":
-                self.line(f"[{'':>7s}   t={msg.get('t', math.nan):7.1f}] MAVLink link {'up' if msg.get('up') else 'DOWN'}"
-                          f": {msg.get('detail', '')}")
+                self.line(f"[{tms}] MAVLink link {'up' if msg.get('up') else 'DOWN'}: {msg.get('detail', '')}")
             elif ev == "gps":
-                self.line(f"[{'':>7s}   t={msg.get('t', math.nan):7.1f}] GPS {'fix' if msg.get('ok') else 'LOST'}: "
-                          f"{msg.get('detail', '')}")
+                self.line(f"[{tms}] GPS {'fix' if msg.get('ok') else 'LOST'}: {msg.get('detail', '')}")
             elif ev == "statustext":
-                self.line(f"[{'':>7s}   t={msg.get('t', math.nan):7.1f}] autopilot: {msg.get('text', msg.get('detail', ''))}")
+                self.line(f"[{tms}] autopilot says: {msg.get('text', msg.get('detail', ''))}")
             elif ev == "target":
                 r = msg.get("result")
                 if r == "clipped":
@@ -167,10 +175,10 @@ class Printer:
         elif kind == "fault":
             f = msg.get("fault")
             if f == "link_back":
-                self.line(f"[{msg['t_mission']:7.1f} s] fault: the MAVLink link is back")
+                self.line(f"[{tms}] fault: the MAVLink link is back")
             else:
                 extra = f" at {msg['inr_db']:g} dB INR" if "inr_db" in msg else ""
-                self.line(f"[{msg['t_mission']:7.1f} s] fault: {f} for {msg['duration_s']:g} s{extra}")
+                self.line(f"[{tms}] fault: {f} for {msg['duration_s']:g} s{extra}")
         elif kind == "target":
             self.counts["targets"] += 1
         elif kind == "command":
@@ -187,6 +195,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return _run(args)
+    except KeyboardInterrupt:  # Ctrl-C before the flight started (afterwards it stops the flight cleanly)
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 0
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
