@@ -357,6 +357,7 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
     mcfg = tb.mission.cfg
     stop = StopFlag().install()
     tb.begin()
+    t_begin = tb.now()
     end_reason = "done"
     last_prog = 0.0
     try:
@@ -379,6 +380,11 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
             if m.t0 is not None and now - m.t0 > mcfg.end_time + 400.0:
                 end_reason = "timeout"
                 pr.line(f"{PROG}: the vehicle has not landed 400 s after the search ended: stopping", always=True)
+                break
+            if m.t0 is None and now - t_begin > 300.0:
+                end_reason = "no takeoff"
+                pr.line(f"{PROG}: no takeoff in 300 s (phase {m.phase}): the autopilot refused? the log says more",
+                        always=True)
                 break
             if time.monotonic() - last_prog >= 1.0:
                 last_prog = time.monotonic()

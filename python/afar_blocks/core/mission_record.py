@@ -409,7 +409,7 @@ class MissionRecorder:
         s = dict(summary or {})
         s.update(out=str(self.out), marks=est["marks"], truth=est["truth"], readings=self.n_readings,
                  samples=len(self.samples), plots=[str(p) for p in self.plots],
-                 files=sorted(p.name for p in self.out.iterdir() if p.is_file()))
+                 files=sorted({p.name for p in self.out.iterdir() if p.is_file()} | {"summary.json"}))
         (self.out / "summary.json").write_text(dumps(s) + "\n")
         self.close()
         return s
