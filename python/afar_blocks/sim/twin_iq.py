@@ -152,14 +152,15 @@ class IqTwin:
                     rows.append(None)
                     continue
                 g = (lambda k, s=s: (s[k] if isinstance(s, dict) else getattr(s, k)))
-                e, n = self.frame.to_en(g("lat"), g("lon"))
-                rows.append((float(e), float(n), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
+                rows.append((g("lat"), g("lon"), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
                              g("ve_mps"), g("vn_mps"), -g("vd_mps")))
             if any(r is not None for r in rows):
                 # times the truth does not cover yet (its physics a step behind the clock): hold the nearest
                 ok = [i for i, r in enumerate(rows) if r is not None]
                 rows = [rows[min(ok, key=lambda j: abs(j - i))] if r is None else r for i, r in enumerate(rows)]
                 a = np.array(rows, float)
+                a[:, 0], a[:, 1] = self.frame.to_en(a[:, 0], a[:, 1])  # one call for all knots (was a quarter of
+                #                                                        the twin's time, knot by knot)
                 a[:, 3] = np.degrees(np.unwrap(np.radians(a[:, 3])))
                 return tuple(a.T)
         if not self._tele:
