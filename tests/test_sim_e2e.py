@@ -96,7 +96,7 @@ def test_the_mission_completes_with_estimates_at_both_marks(flown):
 
 def test_geofence_held_for_every_target_the_emulator_received(flown):
     got = flown["summary"]["stats"]["vehicle"]["targets"]
-    assert len(got) >= 3  # the search's legs, as the emulator decoded them from the wire
+    assert len(got) >= 3, flown["summary"]["stats"]  # the search's legs, as the emulator decoded them
     for t in got:
         # the bridge's fence: inside the drone box less its 5 m margin (a hair for the 1e-7 deg encoding), 20..100 m
         assert AFAR_FIELD.drone_box.contains(t["lat"], t["lon"], AFAR_FIELD.margin_m - 0.02), t

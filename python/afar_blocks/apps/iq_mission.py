@@ -95,6 +95,43 @@ class FixGate(gr.basic_block):
         self.message_port_pub(self._p, msg)
 
 
+class PaceGate(gr.basic_block):
+    """Telemetry on its way to twin_source, held back while the mission's thread is more than ``lead_s`` of
+    mission time behind it (at most ``max_wait_s`` of wall time per message). The twin waits for telemetry
+    before each chunk, so on a busy machine the simulated clock cannot run away from the mission: an estimate
+    at a mark sees the samples up to the mark, not those of the seconds after it."""
+
+    def __init__(self, mission, lead_s: float = 0.5, max_wait_s: float = 2.0):
+        gr.basic_block.__init__(self, name="afar_pace_gate", in_sig=None, out_sig=None)
+        self.mission = mission
+        self.lead_s = float(lead_s)
+        self.max_wait_s = float(max_wait_s)
+        self._p = pmt.intern("telemetry")
+        self._t = pmt.intern("t")
+        self.message_port_register_in(self._p)
+        self.message_port_register_out(self._p)
+        self.set_msg_handler(self._p, self._on_telemetry)
+        self.held_s = 0.0
+        self._stopping = False
+
+    def stop(self):
+        self._stopping = True
+        return True
+
+    def _on_telemetry(self, msg):
+        # blocks this gate's own message thread only, on purpose: the twin waits for what it lets through
+        try:
+            t = pmt.to_double(pmt.dict_ref(msg, self._t, pmt.from_double(-1e300)))
+        except Exception:  # noqa: BLE001 - not a telemetry dict: pass it on, the twin counts it
+            t = -1e300
+        w0 = time.monotonic()
+        while (not self._stopping and self.mission.t < t - self.lead_s
+               and time.monotonic() - w0 < self.max_wait_s):
+            time.sleep(0.001)
+        self.held_s += time.monotonic() - w0
+        self.message_port_pub(self._p, msg)
+
+
 class MissionChain:
     """The mission's blocks around a sounder's ``meas`` port, connected in ``tb``: sample_filter,
     mission_control (over a :class:`~afar_blocks.core.mission.Mission` that logs to ``recorder.log``),
@@ -282,7 +319,12 @@ class IqMission(gr.top_block):
         self.chain = MissionChain(self, meas_block, "meas", connection=connection, clock=mission_clock,
                                   preset=preset, config=cfg, recorder=recorder, zmq=zmq, allow_remote=allow_remote,
                                   events=self.events, field=field, mission=mission, strategy=strategy)
-        self.msg_connect(self.chain.bridge, "telemetry", self.twin, "telemetry")
+        if self.external:
+            self.msg_connect(self.chain.bridge, "telemetry", self.twin, "telemetry")
+        else:
+            self.pace = PaceGate(mission)
+            self.msg_connect(self.chain.bridge, "telemetry", self.pace, "telemetry")
+            self.msg_connect(self.pace, "telemetry", self.twin, "telemetry")
         self.mission = mission
         self.recorder = recorder
         if self.external:
@@ -412,6 +454,7 @@ class IqMission(gr.top_block):
         s = {"sim_s": self.now(), "wall_s": wall, "x_real_time": self.now() / wall if wall > 0 else None,
              "readings": self.sounder.readings(), "dropped_periods": self.sounder.dropped_periods(),
              "twin_sync_timeouts": self.twin.sync_timeouts, "filter": self.chain.filter.counts(),
+             "paced_wall_s": getattr(getattr(self, "pace", None), "held_s", 0.0),
              "bridge": {k: v for k, v in self.chain.bridge.stats().items()
                         if k in ("telemetry", "link_losses", "targets_sent", "fence_blocked", "internal_errors")}}
         if self.vehicle is not None:
