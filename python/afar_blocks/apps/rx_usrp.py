@@ -194,6 +194,10 @@ def main(argv=None, flowgraph=None) -> int:
                     print(f"{PROG}: autopilot: {msg.get('detail') or msg.get('text')}", file=sys.stderr)
             for p in tb.recorder.draw_pending(plot_map):
                 print(f"{PROG}: wrote {p}", file=sys.stderr)
+            if ch.mission.done and not getattr(tb, "_said_done", False):
+                tb._said_done = True
+                print(f"{PROG}: the mission is complete (landed, both estimates given): Ctrl-C to stop",
+                      file=sys.stderr)
     run(tb, duration=options.duration, progress=progress, every=0.5)
     tb.readings.close()
     if tb.mission is not None:
