@@ -42,6 +42,13 @@ def test_a_fresh_run_replaces_the_previous_mission(tmp_path, repo, venv_python):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "replacing the earlier mission" in r.stdout
     assert sum(1 for x in read_jsonl(tmp_path / "mission.jsonl") if x["kind"] == "run") == 1
+    # but a folder with a log afar_sim did not write (a real flight's) is never touched
+    flight = tmp_path / "flight"
+    flight.mkdir()
+    (flight / "mission.jsonl").write_text(json.dumps({"kind": "run", "level": "usrp"}) + "\n")
+    r = subprocess.run(cmd[:-3] + ["--out", str(flight), "-q"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "did not write" in r.stderr
+    assert (flight / "mission.jsonl").read_text().count("\n") == 1
 
 
 def test_against_an_external_autopilot_on_its_own_clock(tmp_path, repo, venv_python):

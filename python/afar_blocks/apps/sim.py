@@ -130,7 +130,9 @@ class Printer:
         if not (isinstance(tm, (int, float)) and math.isfinite(tm)):
             t = msg.get("t")
             tm = t - self.t0 if self.t0 is not None and isinstance(t, (int, float)) and math.isfinite(t) else None
-        return f"{tm + 0.0:7.1f} s" if tm is not None else "on ground"
+        if tm is None:
+            return "on ground"
+        return f"{0.0 if abs(tm) < 0.05 else tm:7.1f} s"
 
     def event(self, kind, msg):
         if kind == "mission_status" and msg.get("event") == "takeoff" and isinstance(msg.get("t"), (int, float)):
@@ -257,6 +259,11 @@ def _prepare_out(args, s, resume):
     out.mkdir(parents=True, exist_ok=True)
     log = out / "mission.jsonl"
     if resume is None:
+        if log.exists():
+            first = next(iter(_first_records(log)), {})
+            if first.get("kind") != "run" or first.get("level") not in ("iq", "readings"):
+                raise ValueError(f"{out} holds a mission log that {PROG} did not write (a real flight's?): "
+                                 "choose another --out")
         old = [n for n in MISSION_FILES if (out / n).exists()] + [p.name for p in out.glob("map_*.png")]
         for n in old:
             (out / n).unlink()
@@ -267,6 +274,20 @@ def _prepare_out(args, s, resume):
     if not log.exists():
         shutil.copyfile(src, log)  # the continuation keeps the whole mission in one log
     return out, True, False
+
+
+def _first_records(path, n=1):
+    import json
+    out = []
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            try:
+                out.append(json.loads(line))
+            except ValueError:
+                break
+            if len(out) >= n:
+                break
+    return out
 
 
 def _run(args) -> int:
