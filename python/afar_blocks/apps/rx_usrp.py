@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     m = p.add_argument_group("the mission (with --autopilot)")
     m.add_argument("--autopilot", metavar="CONNECTION", default=None,
-                   help="fly the mission: MAVLink to the flight controller (/dev/ttyACM0:921600, udpin:0.0.0.0:14550, "
+                   help="fly the mission: MAVLink to the flight controller (/dev/ttyACM0:921600, udpin:127.0.0.1:14550, "
                         "tcp:HOST:PORT)")
     m.add_argument("--dry-run", action="store_true",
                    help="build everything and connect to the autopilot, but send no command and no target")
