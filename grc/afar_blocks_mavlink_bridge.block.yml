@@ -1,5 +1,5 @@
 id: afar_blocks_mavlink_bridge
-label: MAVLink Bridge
+label: AFAR MAVLink Bridge
 category: '[AFAR]/MAVLink'
 flags: [python]
 
