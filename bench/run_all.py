@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of gr-afar in one run, figures and JSON in out/bench/.
 
-    .venv/bin/python bench/run_all.py [--out out/bench] [--missions 100] [--quick]
+    .venv/bin/python bench/run_all.py [--out out/bench] [--missions 100] [--iq-subset 3] [--quick]
 
 Runs, one after the other (each measures its own baseline side by side in the same run): the sounder against
 an AERPAW-style reference chain, the radio map against the paper's per-sample scikit-learn refit, the MAVLink
@@ -29,6 +29,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=str(REPO / "out" / "bench"))
     ap.add_argument("--missions", type=int, default=100)
+    ap.add_argument("--iq-subset", type=int, default=3, help="closed-loop missions re-flown on the IQ-level twin")
     ap.add_argument("--quick", action="store_true", help="shorter runs (a smoke test of the benchmarks)")
     a = ap.parse_args(argv)
     out = Path(a.out)
@@ -43,7 +44,7 @@ def main(argv=None):
         ("offline", [PY, "apps/afar_bench", "offline", "-o", str(out / "offline.json"), "--md", str(out / "offline.md")]),
         ("closed loop", [PY, "apps/afar_bench", "closed-loop", "--missions", str(5 if q else a.missions),
                          "-o", str(out / "closed_loop.json"), "--md", str(out / "closed_loop.md"),
-                         "--cdf", str(out / "closed_loop_cdf.png")]),
+                         "--cdf", str(out / "closed_loop_cdf.png"), "--iq-subset", str(0 if q else a.iq_subset)]),
     ]
     failed = [name for name, cmd in steps if run(name, cmd) != 0]
     if failed:

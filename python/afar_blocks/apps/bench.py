@@ -185,8 +185,29 @@ def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
 
 
 def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
-    from ..sim import iq_mission  # the IQ-level twin mission (GNU Radio flowgraph)
-    return iq_mission.bench_rows(seed, strategy, marks)
+    """The same mission (seed: rover, channel, vehicle) flown by ``afar_sim --iq``: the IQ-level twin through
+    the real flowgraph (pn_sounder, sample_filter, mission_control, mavlink_bridge over loopback TCP)."""
+    import subprocess
+    import tempfile
+    from ..core.paths import repo_dir
+    with tempfile.TemporaryDirectory(prefix="afar_bench_iq_") as tmp:
+        cmd = [sys.executable, str(repo_dir() / "apps" / "afar_sim"), "--iq", "--preset", strategy, "--seed",
+               str(seed), "--marks", ",".join(f"{m:g}" for m in marks), "--zmq", "none", "-q", "-o", tmp]
+        t0 = time.perf_counter()
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        wall = time.perf_counter() - t0
+        est = Path(tmp) / "estimates.json"
+        if r.returncode != 0 or not est.is_file():
+            raise RuntimeError(f"afar_sim --iq --seed {seed} failed ({r.returncode}): {r.stderr[-2000:]}")
+        marks_got = {m["mark_s"]: m for m in json.loads(est.read_text())["marks"]}
+    rows = []
+    for mark in marks:
+        m = marks_got.get(float(mark))
+        rows.append({"mission": seed, "strategy": strategy, "mark_s": float(mark),
+                     "lat": m["lat"] if m else None, "lon": m["lon"] if m else None,
+                     "sigma_m": m.get("sigma_m") if m else None, "error_m": m.get("error_m") if m else None,
+                     "wall_s": wall, "level": "iq"})
+    return rows
 
 
 def run_closed_loop(args) -> int:
@@ -284,7 +305,20 @@ def closed_markdown(out) -> list[str]:
         lines += _md_summary({"default (IQ-level twin)": iq["summary"].get("default", {}),
                               "default (reading-level, same seeds)": iq["readings_same_seeds"].get("default", {})},
                              marks, f"IQ-level re-run of {len({r['mission'] for r in iq['results']})} missions")
+        # mission by mission: the same seed (rover, channel, vehicle) at both levels
+        rl = {(r["mission"], r["mark_s"]): r["error_m"] for r in out["results"] if r["strategy"] == "default"}
+        hdr = " | ".join(f"{lvl} {m:g} s" for m in marks for lvl in ("readings", "IQ"))
+        lines += ["| mission | " + hdr + " |", "| --- |" + " --- |" * (2 * len(marks))]
+        for s in sorted({r["mission"] for r in iq["results"]}):
+            iqe = {r["mark_s"]: r["error_m"] for r in iq["results"] if r["mission"] == s}
+            cells = [_fmt(v) for m in marks for v in (rl.get((s, float(m))), iqe.get(float(m)))]
+            lines.append(f"| {s} | " + " | ".join(cells) + " |")
+        lines.append("")
     return lines
+
+
+def _fmt(v) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{v:.1f}"
 
 
 def plot_cdf(out, path):
