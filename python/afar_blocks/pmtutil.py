@@ -1,4 +1,6 @@
 """Conversions between gr-afar's message dicts and PMT dicts (the wire format between blocks)."""
+import json
+
 import pmt
 
 from .core.messages import clean
@@ -23,3 +25,69 @@ def from_pmt(p) -> dict:
     if not isinstance(out, dict):
         raise ValueError("PMT dict did not convert to a dict")
     return {str(k): v for k, v in out.items()}
+
+
+def json_config(config, what: str) -> dict:
+    """A block's config parameter as a dict: a dict, a JSON object in a string, or empty (None, "", {}).
+    Anything else is a ValueError that names ``what`` (e.g. "sample_filter config")."""
+    if config in (None, "", {}):
+        return {}
+    if isinstance(config, dict):
+        return config
+    try:
+        d = json.loads(config)
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{what} must be a dict or a JSON object, got {config!r} ({exc})") from exc
+    if not isinstance(d, dict):
+        raise ValueError(f"{what} must be a JSON object, got {config!r}")
+    return d
+
+
+STOP = object()   # the sentinel that ends a block's thread
+
+
+class QueuedHandlers:
+    """What a message block's handlers and life cycle share: a handler only converts the PMT dict and enqueues
+    it (``_put``) for the block's own thread; a full queue is counted in ``dropped``, a malformed message in
+    ``errors`` (``last_error`` says what), never raised into GNU Radio's message thread. ``start``/``stop`` run
+    and end that thread (``_run``, which returns on ``STOP``)."""
+
+    _thread_name = "afar-block"
+    _stop_timeout_s = 5.0
+
+    def _init_queue(self, max_queue: int):
+        import queue
+        self._q = queue.Queue(maxsize=int(max_queue))
+        self._thread = None
+        self._n_in = 0        # messages enqueued (written by GNU Radio's thread only)
+        self._n_done = 0      # messages handled (written by the block's thread only)
+        self.dropped = 0
+        self.errors = 0
+        self.last_error = ""
+
+    def _put(self, kind, msg):
+        import queue
+        try:
+            self._q.put_nowait((kind, from_pmt(msg)))
+            self._n_in += 1
+        except queue.Full:
+            self.dropped += 1
+        except ValueError as exc:
+            self._error(f"{kind}: {exc}")
+
+    def _error(self, text):
+        self.errors += 1
+        self.last_error = text
+
+    def start(self):
+        import threading
+        self._thread = threading.Thread(target=self._run, name=self._thread_name, daemon=True)
+        self._thread.start()
+        return True
+
+    def stop(self):
+        if self._thread is not None:
+            self._q.put(STOP)
+            self._thread.join(timeout=self._stop_timeout_s)
+            self._thread = None
+        return True

@@ -14,9 +14,7 @@ Targets: a new one when there is none yet and the drone is airborne, when the dr
 """
 from __future__ import annotations
 
-import json
 import math
-import queue
 import threading
 import time
 
@@ -26,36 +24,24 @@ from gnuradio import gr
 from .core.geodesy import distance_m
 from .core.radio_map import BackgroundRefit, PhysicsRadioMap, make_radio_map
 from .core.planner import make_planner
-from .pmtutil import from_pmt, to_pmt
+from .pmtutil import STOP as _STOP, QueuedHandlers, json_config, to_pmt
 
-_STOP = object()
 MARKS = ((180.0, "3min"), (600.0, "10min"))
 
 
-def _json_dict(config, what):
-    if config in (None, "", {}):
-        return {}
-    if isinstance(config, dict):
-        return config
-    try:
-        d = json.loads(config)
-    except (TypeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"radio_mapper {what} must be a dict or a JSON object ({exc})") from exc
-    if not isinstance(d, dict):
-        raise ValueError(f"radio_mapper {what} must be a JSON object")
-    return d
-
-
-class radio_mapper(gr.basic_block):
+class radio_mapper(QueuedHandlers, gr.basic_block):
     """Radio map + planner. ``preset`` "default" or "paper"; ``config``: a dict / JSON object with optional
     sections ``{"map": {...}, "planner": {...}}`` overriding core.radio_map.MapConfig and
     core.planner.PlannerConfig fields. ``takeoff_t``: the mission clock's takeoff time (NaN: the first telemetry
     above 1 m). ``plan``: publish targets (False: map and estimates only)."""
 
+    _thread_name = "afar-radio-mapper"
+    _stop_timeout_s = 10.0
+
     def __init__(self, preset: str = "default", config="", takeoff_t: float = math.nan, plan: bool = True,
                  arrive_m: float = 5.0, replan_s: float = 10.0, max_queue: int = 10000):
         gr.basic_block.__init__(self, name="afar_radio_mapper", in_sig=None, out_sig=None)
-        cfg = _json_dict(config, "config")
+        cfg = json_config(config, "radio_mapper config")
         bad = sorted(set(cfg) - {"map", "planner"})
         if bad:
             raise ValueError(f"radio_mapper config sections must be 'map' and/or 'planner', got {bad}")
@@ -68,10 +54,7 @@ class radio_mapper(gr.basic_block):
         self.arrive_m = float(arrive_m)
         self.replan_s = float(replan_s)
         self.takeoff_t = float(takeoff_t)
-        self._q: queue.Queue = queue.Queue(maxsize=int(max_queue))
-        self._thread = None
-        self._n_in = 0        # messages enqueued (written by GNU Radio's thread only)
-        self._n_done = 0      # messages handled (written by the block's thread only)
+        self._init_queue(max_queue)
         self.drone = None
         self.target = None
         self._target_t = -math.inf
@@ -80,9 +63,6 @@ class radio_mapper(gr.basic_block):
         self._next_refit = None
         self.samples = []
         self.update_ms = []
-        self.errors = 0
-        self.last_error = ""
-        self.dropped = 0
         self.events = []
         self._p_sample, self._p_tel = pmt.intern("sample"), pmt.intern("telemetry")
         self._p_target, self._p_est, self._p_status = pmt.intern("target"), pmt.intern("estimate"), pmt.intern("status")
@@ -93,37 +73,16 @@ class radio_mapper(gr.basic_block):
         self.set_msg_handler(self._p_sample, self._on_sample)
         self.set_msg_handler(self._p_tel, self._on_tel)
 
-    # handlers: convert and enqueue only
-    def _put(self, kind, msg):
-        try:
-            self._q.put_nowait((kind, from_pmt(msg)))
-            self._n_in += 1
-        except queue.Full:
-            self.dropped += 1
-        except ValueError as exc:
-            self._error(f"{kind}: {exc}")
-
+    # handlers: convert and enqueue only (QueuedHandlers._put)
     def _on_sample(self, msg):
         self._put("sample", msg)
 
     def _on_tel(self, msg):
         self._put("telemetry", msg)
 
-    def _error(self, text):
-        self.errors += 1
-        self.last_error = text
-
-    # GNU Radio life cycle
-    def start(self):
-        self._thread = threading.Thread(target=self._run, name="afar-radio-mapper", daemon=True)
-        self._thread.start()
-        return True
-
+    # GNU Radio life cycle: QueuedHandlers.start runs _run in the block's own thread
     def stop(self):
-        if self._thread is not None:
-            self._q.put(_STOP)
-            self._thread.join(timeout=10.0)
-            self._thread = None
+        QueuedHandlers.stop(self)
         self.refitter.join(timeout=10.0)
         return True
 

@@ -7,7 +7,6 @@ block's own thread, which takes whatever has queued in one go (consecutive readi
 """
 from __future__ import annotations
 
-import json
 import math
 import queue
 import threading
@@ -18,33 +17,20 @@ from gnuradio import gr
 
 from .core.messages import MessageError
 from .core.sample_filter import SampleFilter, filter_config
-from .pmtutil import from_pmt, to_pmt
-
-_STOP = object()
+from .pmtutil import STOP as _STOP, QueuedHandlers, json_config, to_pmt
 
 
-def _overrides(config):
-    if config in (None, "", {}):
-        return None
-    if isinstance(config, dict):
-        return config
-    try:
-        d = json.loads(config)
-    except (TypeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"sample_filter config must be a dict or a JSON object, got {config!r} ({exc})") from exc
-    if not isinstance(d, dict):
-        raise ValueError("sample_filter config must be a JSON object")
-    return d
-
-
-class sample_filter(gr.basic_block):
+class sample_filter(QueuedHandlers, gr.basic_block):
     """Sample filter. ``preset``: "default" (continuous bins, pilot-lost readings kept as censored, saturation
     flagged) or "paper" (hover samples, quality-variance rule); ``config``: a dict or JSON object overriding any
     field of core.sample_filter.FilterConfig (e.g. ``{"bin_s": 2.0}``)."""
 
+    _thread_name = "afar-sample-filter"
+    _stop_timeout_s = 5.0
+
     def __init__(self, preset: str = "default", config="", max_queue: int = 100000, telemetry_wall_s: float = 2.0):
         gr.basic_block.__init__(self, name="afar_sample_filter", in_sig=None, out_sig=None)
-        over = dict(_overrides(config) or {})
+        over = dict(json_config(config, "sample_filter config"))
         # GNU Radio drains each input port's queue in turn, so readings can run far ahead (in stream time) of
         # the telemetry that goes with them when the flowgraph runs faster than real time. Here a reading
         # waits for a fix after it; only when no telemetry has come for telemetry_wall_s seconds of wall time
@@ -54,14 +40,8 @@ class sample_filter(gr.basic_block):
         self.telemetry_wall_s = float(telemetry_wall_s)
         self._last_tel_wall = time.monotonic()
         self.preset = preset
-        self._q: queue.Queue = queue.Queue(maxsize=int(max_queue))
-        self._thread = None
-        self._n_in = 0        # messages enqueued (written by GNU Radio's thread only)
-        self._n_done = 0      # messages handled (written by the block's thread only)
+        self._init_queue(max_queue)
         self._lock = threading.Lock()
-        self.dropped = 0
-        self.errors = 0
-        self.last_error = ""
         self.n_out = 0
         self._p_meas, self._p_tel, self._p_ctl = pmt.intern("meas"), pmt.intern("telemetry"), pmt.intern("control")
         self._p_sample = pmt.intern("sample")
@@ -72,16 +52,7 @@ class sample_filter(gr.basic_block):
         self.set_msg_handler(self._p_tel, self._on_tel)
         self.set_msg_handler(self._p_ctl, self._on_ctl)
 
-    # handlers: convert and enqueue only
-    def _put(self, kind, msg):
-        try:
-            self._q.put_nowait((kind, from_pmt(msg)))
-            self._n_in += 1
-        except queue.Full:
-            self.dropped += 1
-        except ValueError as exc:
-            self._error(f"{kind}: {exc}")
-
+    # handlers: convert and enqueue only (QueuedHandlers._put)
     def _on_meas(self, msg):
         self._put("meas", msg)
 
@@ -92,23 +63,7 @@ class sample_filter(gr.basic_block):
     def _on_ctl(self, msg):
         self._put("control", msg)
 
-    def _error(self, text):
-        self.errors += 1
-        self.last_error = text
-
-    # GNU Radio life cycle
-    def start(self):
-        self._thread = threading.Thread(target=self._run, name="afar-sample-filter", daemon=True)
-        self._thread.start()
-        return True
-
-    def stop(self):
-        if self._thread is not None:
-            self._q.put(_STOP)
-            self._thread.join(timeout=5.0)
-            self._thread = None
-        return True
-
+    # GNU Radio life cycle: QueuedHandlers.start/stop run _run in the block's own thread
     def _run(self):
         while True:
             try:

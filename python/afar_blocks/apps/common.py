@@ -41,3 +41,36 @@ def latlon(text: str) -> tuple[float, float]:
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
         raise argparse.ArgumentTypeError(f"{text!r} is not a latitude,longitude pair")
     return lat, lon
+
+
+def add_usrp_args(p: argparse.ArgumentParser, *, transmit: bool = False) -> None:
+    """GNU Radio's usual USRP options: --args, --freq, --gain, --samp-rate, --antenna (the B210 at 3.24 GHz,
+    2 Msps; receive: RX2 at 40 dB, transmit: TX/RX at 60 dB)."""
+    p.add_argument("-a", "--args", default="" if transmit else "type=b200", help="UHD device arguments")
+    p.add_argument("-f", "--freq", type=float, default=3.24e9, help="carrier frequency (Hz)")
+    p.add_argument("-g", "--gain", type=float, default=60.0 if transmit else 40.0,
+                   help=f"USRP {'transmit' if transmit else 'receive'} gain (dB)")
+    p.add_argument("-s", "--samp-rate", type=float, default=2e6,
+                   help="sample rate (chip rate = rate / samples per chip)" if transmit else "sample rate (S/s)")
+    p.add_argument("--antenna", default="TX/RX" if transmit else "RX2",
+                   help=f"USRP {'transmit' if transmit else 'receive'} antenna")
+
+
+def usrp_source(o, cpu_format: str = "fc32"):
+    """A one-channel UHD source as the options say (args, samp_rate, freq, gain, antenna), refusing a rate the
+    device does not give exactly, its time set to the host's UNIX time (so rx_time tags are UNIX). Returns
+    (source, the UNIX time it was set to)."""
+    import time
+    from gnuradio import uhd
+    src = uhd.usrp_source(o.args, uhd.stream_args(cpu_format=cpu_format, otw_format="sc16", channels=[0]))
+    src.set_samp_rate(o.samp_rate)
+    actual = src.get_samp_rate()
+    if abs(actual - o.samp_rate) > 1e-6 * o.samp_rate:
+        raise RuntimeError(f"the USRP runs at {actual:g} S/s, not {o.samp_rate:g}")
+    src.set_center_freq(o.freq, 0)
+    src.set_gain(o.gain, 0)
+    if o.antenna:
+        src.set_antenna(o.antenna, 0)
+    now = time.time()
+    src.set_time_now(uhd.time_spec(now))
+    return src, now

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from gnuradio import gr
+
+from .common import add_usrp_args, usrp_source
 
 PROG = "afar_record"
 
@@ -28,11 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Record a USRP B210 to SigMF with rx_time in the metadata.",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("-o", "--out", required=True, help="recording base name (OUT.sigmf-meta, OUT.sigmf-data)")
-    p.add_argument("-a", "--args", default="type=b200", help="UHD device arguments")
-    p.add_argument("-f", "--freq", type=float, default=3.24e9, help="carrier frequency (Hz)")
-    p.add_argument("-g", "--gain", type=float, default=40.0, help="USRP receive gain (dB)")
-    p.add_argument("-s", "--samp-rate", type=float, default=2e6, help="sample rate (S/s)")
-    p.add_argument("--antenna", default="RX2", help="USRP receive antenna")
+    add_usrp_args(p)
     p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
     p.add_argument("--datatype", choices=("ci16_le", "cf32_le"), default="ci16_le")
     return p
@@ -56,18 +53,7 @@ class Recorder(gr.top_block):
     def make_source(self):
         from gnuradio import uhd
         o = self.options
-        fmt = "sc16" if o.datatype == "ci16_le" else "fc32"
-        src = uhd.usrp_source(o.args, uhd.stream_args(cpu_format=fmt, otw_format="sc16", channels=[0]))
-        src.set_samp_rate(o.samp_rate)
-        actual = src.get_samp_rate()
-        if abs(actual - o.samp_rate) > 1e-6 * o.samp_rate:
-            raise RuntimeError(f"the USRP runs at {actual:g} S/s, not {o.samp_rate:g}")
-        src.set_center_freq(o.freq, 0)
-        src.set_gain(o.gain, 0)
-        if o.antenna:
-            src.set_antenna(o.antenna, 0)
-        now = time.time()
-        src.set_time_now(uhd.time_spec(now))
+        src, now = usrp_source(o, "sc16" if o.datatype == "ci16_le" else "fc32")
         self.start_time = float(int(now) + 1)  # a timed start on a whole second: rx_time tags it exactly
         src.set_start_time(uhd.time_spec(self.start_time))
         return src

@@ -37,17 +37,15 @@ import time  # noqa: E402
 
 from gnuradio import blocks, gr  # noqa: E402
 
+from .common import add_usrp_args, usrp_source  # noqa: E402
+
 PROG = "afar_rx_usrp"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="USRP B210 -> PN sounder: readings printed, written to CSV, "
                                 "published over ZMQ.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("-a", "--args", default="type=b200", help="UHD device arguments")
-    p.add_argument("-f", "--freq", type=float, default=3.24e9, help="carrier frequency (Hz)")
-    p.add_argument("-g", "--gain", type=float, default=40.0, help="USRP receive gain (dB)")
-    p.add_argument("-s", "--samp-rate", type=float, default=2e6, help="sample rate (S/s)")
-    p.add_argument("--antenna", default="RX2", help="USRP receive antenna")
+    add_usrp_args(p)
     p.add_argument("--rx-gain-db", type=float, default=None,
                    help="gain subtracted from power_db as AERPAW did (default: --gain)")
     p.add_argument("--max-cfo-hz", type=float, default=12e3, help="carrier offset search range (+-)")
@@ -90,19 +88,7 @@ class RxUsrp(gr.top_block):
 
     def make_source(self):
         """The B210: complex64 at samp_rate, its time set to the host's UNIX time (so rx_time tags are UNIX)."""
-        from gnuradio import uhd
-        o = self.options
-        src = uhd.usrp_source(o.args, uhd.stream_args(cpu_format="fc32", channels=[0]))
-        src.set_samp_rate(o.samp_rate)
-        actual = src.get_samp_rate()
-        if abs(actual - o.samp_rate) > 1e-6 * o.samp_rate:
-            raise RuntimeError(f"the USRP runs at {actual:g} S/s, not {o.samp_rate:g}")
-        src.set_center_freq(o.freq, 0)
-        src.set_gain(o.gain, 0)
-        if o.antenna:
-            src.set_antenna(o.antenna, 0)
-        src.set_time_now(uhd.time_spec(time.time()))
-        return src
+        return usrp_source(self.options)[0]
 
     def build_receive_chain(self, source):
         """source -> pn_sounder (its float outputs to null sinks). Returns (sounder block, 'meas')."""

@@ -20,6 +20,7 @@ import time
 import numpy as np
 
 from ..core.recording import parse_datetime
+from .common import add_usrp_args
 from ..core.waveform import PilotSpec
 
 PROG = "afar_tx"
@@ -70,11 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Transmit the AFAR PN pilot with a USRP, or write it "
                                 "through a channel model to a SigMF recording (--sigmf).",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("-a", "--args", default="", help="UHD device arguments")
-    p.add_argument("-f", "--freq", type=float, default=3.24e9, help="carrier frequency (Hz)")
-    p.add_argument("-g", "--gain", type=float, default=60.0, help="USRP transmit gain (dB)")
-    p.add_argument("-s", "--samp-rate", type=float, default=2e6, help="sample rate (chip rate = rate / samples per chip)")
-    p.add_argument("--antenna", default="TX/RX", help="USRP transmit antenna")
+    add_usrp_args(p, transmit=True)
     p.add_argument("--duration", type=float, default=None,
                    help="seconds to transmit (default: until Ctrl-C; 10 s for --sigmf)")
     add_pilot_args(p)
