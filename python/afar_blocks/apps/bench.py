@@ -222,15 +222,21 @@ def run_closed_loop(args) -> int:
     tasks = [(s, st) for s in seeds for st in strategies]
     t0 = time.perf_counter()
     backend = {"loky": None}.get(args.backend, args.backend)
-    if backend == "dask":
-        from dask.distributed import Client  # noqa: F401  (a cluster: pip install dask distributed)
-        client = Client(args.scheduler) if args.scheduler else Client()
-        print(f"afar_bench: running on {client}", file=sys.stderr)
-    elif backend == "ray":
-        import ray
-        from ray.util.joblib import register_ray
-        register_ray()
-        ray.init(address=args.scheduler or None)
+    try:
+        if backend == "dask":
+            from dask.distributed import Client
+            client = Client(args.scheduler) if args.scheduler else Client()
+            print(f"afar_bench: running on {client}", file=sys.stderr)
+        elif backend == "ray":
+            import ray
+            from ray.util.joblib import register_ray
+            register_ray()
+            ray.init(address=args.scheduler or None)
+    except ImportError as exc:
+        pkg = "dask[distributed]" if backend == "dask" else "ray"
+        print(f"afar_bench: --backend {backend} needs {pkg} ({exc}); install it into .venv on this machine and "
+              f"on every worker: .venv/bin/pip install '{pkg}'", file=sys.stderr)
+        return 2
     ctx = parallel_backend(backend) if backend else _null()
     with ctx:
         per = Parallel(n_jobs=args.jobs, verbose=0 if args.quiet else 5)(
