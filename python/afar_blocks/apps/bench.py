@@ -50,6 +50,12 @@ def summarize(rows, key: str, marks) -> dict:
                 continue
             out[name][f"{mark:g}"] = {"n": int(e.size), "mean": float(e.mean()), "median": float(np.median(e)),
                                       "p90": float(np.percentile(e, 90))}
+            # how honest sigma_m is: the share of errors beyond 1 and 2 sigma_m (a 2-D Gaussian: 37 %, 1.8 %)
+            es = np.array([(r["error_m"], r.get("sigma_m")) for r in rows if r[key] == name and r["mark_s"] == mark
+                           and r["error_m"] is not None and r.get("sigma_m") is not None], float)
+            if es.size and np.isfinite(es).all():
+                out[name][f"{mark:g}"].update(over_sigma=float(np.mean(es[:, 0] > es[:, 1])),
+                                              over_2sigma=float(np.mean(es[:, 0] > 2 * es[:, 1])))
     return out
 
 
@@ -303,6 +309,11 @@ def closed_markdown(out) -> list[str]:
     for k, v in t.items():
         lines.append(f"| {k} | {v:.2f} |")
     lines.append("")
+    cal = [(st, m, v) for st, per in out["summary"].items() for m, v in per.items() if "over_2sigma" in v]
+    if cal:
+        lines += ["| sigma_m calibration | mark | error > sigma_m | error > 2 sigma_m |", "| --- | --- | --- | --- |"]
+        lines += [f"| {st} | {m} s | {v['over_sigma']:.0%} | {v['over_2sigma']:.0%} |" for st, m, v in cal]
+        lines += ["", "(for a 2-D Gaussian error and sigma_m its RMS: 37 % and 1.8 %)", ""]
     lines.append(f"Wall time: {out['wall_s']:.0f} s for {out['missions']} missions x {len(out['strategies'])} "
                  f"strategies on {out['jobs']} jobs ({out['cpus']} CPUs).")
     if "iq_subset" in out:

@@ -23,7 +23,7 @@ Default preset (:class:`PhysicsRadioMap`): the posterior of the transmitter posi
   spread and a weight 1 / (number of correlated bounds around) so that a long censored leg counts as the few
   independent facts it holds; ``eps`` is the chance of a loss that distance does not explain (a deep fade).
 - The estimate is the posterior mean over the credible peak (candidates within ``hpd_nats`` of the maximum);
-  ``sigma_m`` is the root-mean-square distance of the whole posterior from it. It may lie outside the drone box.
+  ``sigma_m`` is the root-mean-square distance of the whole posterior, tempered (``sigma_temper``), from it. It may lie outside the drone box.
 
 Online: the shadowing covariance K depends only on the drone positions, so its Cholesky factor L grows by one
 row per sample, and the whitened regressors ``L^-1 u_c``, ``L^-1 g_c`` of every candidate gain one row in
@@ -74,6 +74,7 @@ class MapConfig:
     a_lim: tuple = (0.0, 4.0)
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
+    sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
     active_nats: float = 20.0      # bounds are evaluated where the Gaussian part is within this of its top
     refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
     refit_every: int = 60
@@ -91,8 +92,8 @@ class MapConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("grid_m", "sig_s_db", "corr_m", "sig_e_db", "p0_sd_db", "hpd_nats", "active_nats",
-                     "refine_step_deg"):
+        for name in ("grid_m", "sig_s_db", "corr_m", "sig_e_db", "p0_sd_db", "hpd_nats", "sigma_temper",
+                     "active_nats", "refine_step_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"radio map {name} must be a positive number, got {v!r}")
@@ -488,7 +489,14 @@ class PhysicsRadioMap:
         wt /= wt.sum()
         e = float(wt @ self.cand_e)
         n = float(wt @ self.cand_n)
-        sig = float(math.sqrt(w @ ((self.cand_e - e) ** 2 + (self.cand_n - n) ** 2)))
+        # sigma_m from the tempered posterior: the model is not the world (the pattern, blockage, the
+        # exponent's prior), and the exact posterior is then overconfident exactly where it is wrong (a false
+        # peak); to the power 1/2 it is calibrated on the twin (afar_bench closed-loop, 100 missions: error >
+        # 2 sigma_m in 1 % / 4 % at 180 / 600 s instead of 7 % / 30 %; > sigma_m in 19 % / 37 %, a 2-D
+        # Gaussian's 37 %), and it stays conservative on the real flights
+        wtemp = w if self.cfg.sigma_temper == 1.0 else np.exp((ll - ll.max()) / self.cfg.sigma_temper)
+        wtemp = wtemp / wtemp.sum()
+        sig = float(math.sqrt(wtemp @ ((self.cand_e - e) ** 2 + (self.cand_n - n) ** 2)))
         k = int(np.argmax(ll))
         lat, lon = self.frame.to_latlon(e, n)
         return {"lat": float(lat), "lon": float(lon), "sigma_m": sig, "e_m": e, "n_m": n,
