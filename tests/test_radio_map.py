@@ -229,3 +229,25 @@ def test_bad_configuration_is_refused():
         make_radio_map("default", {"corr_m": 0})
     with pytest.raises(ValueError, match="pattern"):
         make_radio_map("default", {"pattern": "isotropic"})
+
+
+def test_sigma_m_is_the_tempered_posterior_spread_and_leaves_the_estimate_alone():
+    """sigma_temper only widens the reported spread (the posterior to the power 1/T, T = 2 by default); the
+    position is the untempered credible peak's, so it must not move at all."""
+    samples, _ = synthetic(150, seed=7)
+    maps = {t: make_radio_map("default", {"sigma_temper": t}) for t in (1.0, 2.0)}
+    for m in maps.values():
+        for s in samples:
+            m.add_sample(s)
+    e1, e2 = maps[1.0].estimate(), maps[2.0].estimate()
+    assert e1["lat"] == e2["lat"] and e1["lon"] == e2["lon"]
+    ll, _ = maps[1.0].log_posterior()
+    cand_e, cand_n = maps[1.0].cand_e, maps[1.0].cand_n
+    for t, est in ((1.0, e1), (2.0, e2)):
+        w = np.exp((ll - ll.max()) / t)
+        w /= w.sum()
+        want = math.sqrt(w @ ((cand_e - est["e_m"]) ** 2 + (cand_n - est["n_m"]) ** 2))
+        assert abs(est["sigma_m"] - want) < 1e-6 * max(want, 1.0), (t, est["sigma_m"], want)
+    assert e2["sigma_m"] > e1["sigma_m"]
+    with pytest.raises(ValueError):
+        make_radio_map("default", {"sigma_temper": 0.0})
