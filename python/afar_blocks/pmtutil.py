@@ -1,5 +1,7 @@
 """Conversions between gr-afar's message dicts and PMT dicts (the wire format between blocks)."""
 import json
+import queue
+import threading
 
 import pmt
 
@@ -43,6 +45,20 @@ def json_config(config, what: str) -> dict:
     return d
 
 
+def register_port_handlers(block, ports, handle):
+    """Register each of ``ports`` as a message input of ``block`` whose messages go to ``handle(port, msg)``.
+    GNU Radio 3.10 calls a Python message handler by its name on the block, so each port gets a handler of its
+    own, named ``_handle_<port>`` and set on the block (a lambda or a partial fails at run time)."""
+    for port in ports:
+        block.message_port_register_in(pmt.intern(port))
+
+        def handler(msg, p=port):
+            handle(p, msg)
+        handler.__name__ = f"_handle_{port}"
+        setattr(block, handler.__name__, handler)
+        block.set_msg_handler(pmt.intern(port), handler)
+
+
 STOP = object()   # the sentinel that ends a block's thread
 
 
@@ -56,7 +72,6 @@ class QueuedHandlers:
     _stop_timeout_s = 5.0
 
     def _init_queue(self, max_queue: int):
-        import queue
         self._q = queue.Queue(maxsize=int(max_queue))
         self._thread = None
         self._n_in = 0        # messages enqueued (written by GNU Radio's thread only)
@@ -66,7 +81,6 @@ class QueuedHandlers:
         self.last_error = ""
 
     def _put(self, kind, msg):
-        import queue
         try:
             self._q.put_nowait((kind, from_pmt(msg)))
             self._n_in += 1
@@ -80,7 +94,6 @@ class QueuedHandlers:
         self.last_error = text
 
     def start(self):
-        import threading
         self._thread = threading.Thread(target=self._run, name=self._thread_name, daemon=True)
         self._thread.start()
         return True

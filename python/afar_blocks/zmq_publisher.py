@@ -1,9 +1,8 @@
 """zmq_publisher: publishes the messages it receives as JSON on a ZMQ PUB socket (loopback by default)."""
-import pmt
 from gnuradio import gr
 
 from .core.publisher import JsonPublisher
-from .pmtutil import from_pmt
+from .pmtutil import from_pmt, register_port_handlers
 
 DEFAULT_TOPICS = ("status", "sample", "estimate", "map", "telemetry", "target")
 
@@ -17,14 +16,7 @@ class zmq_publisher(gr.basic_block):
         self._pub = JsonPublisher(endpoint, allow_remote=allow_remote)
         self.endpoint = self._pub.endpoint
         self.errors = 0
-        for topic in topics:
-            self.message_port_register_in(pmt.intern(topic))
-            # GNU Radio 3.10 calls a Python message handler by its name on the block: give each one a name.
-            def handler(msg, t=topic):
-                self._handle(t, msg)
-            handler.__name__ = f"_handle_{topic}"
-            setattr(self, handler.__name__, handler)
-            self.set_msg_handler(pmt.intern(topic), handler)
+        register_port_handlers(self, topics, self._handle)
 
     def _handle(self, topic, msg):
         try:

@@ -41,7 +41,7 @@ from ..core.field import AFAR_FIELD
 from ..core.geodesy import distance_m
 from ..core.mission import Mission, MissionConfig
 from ..core.strategies import filter_preset_for, make_strategy
-from ..pmtutil import from_pmt
+from ..pmtutil import from_pmt, register_port_handlers
 
 SAMP_RATE = 2e6
 TWIN_CHUNK = 65536          # samples per twin work call (32.8 ms): full chunks are 2x faster than GNU Radio's
@@ -57,15 +57,7 @@ class MessageTap(gr.basic_block):
         gr.basic_block.__init__(self, name="afar_message_tap", in_sig=None, out_sig=None)
         self.callback = callback
         self.errors = 0
-        for port in ports:
-            self.message_port_register_in(pmt.intern(port))
-
-            # GNU Radio 3.10 calls a Python handler by its name on the block: give each its own (CONVENTIONS.md)
-            def handler(msg, p=port):
-                self._handle(p, msg)
-            handler.__name__ = f"_handle_{port}"
-            setattr(self, handler.__name__, handler)
-            self.set_msg_handler(pmt.intern(port), handler)
+        register_port_handlers(self, ports, self._handle)
 
     def _handle(self, port, msg):
         try:
@@ -74,17 +66,24 @@ class MessageTap(gr.basic_block):
             self.errors += 1
 
 
-class FixGate(gr.basic_block):
+class _TelemetryGate(gr.basic_block):
+    """A ``telemetry`` message input and output; ``_on_telemetry`` decides what passes, and when."""
+
+    def __init__(self, name):
+        gr.basic_block.__init__(self, name=name, in_sig=None, out_sig=None)
+        self._p = pmt.intern("telemetry")
+        self.message_port_register_in(self._p)
+        self.message_port_register_out(self._p)
+        self.set_msg_handler(self._p, self._on_telemetry)
+
+
+class FixGate(_TelemetryGate):
     """Telemetry in, telemetry out, only while the autopilot reports a 3D fix (``gps_ok``): positions dead
     reckoned through a GPS dropout do not place readings (as the reading-level runner does too)."""
 
     def __init__(self):
-        gr.basic_block.__init__(self, name="afar_fix_gate", in_sig=None, out_sig=None)
-        self._p = pmt.intern("telemetry")
+        super().__init__("afar_fix_gate")
         self._k = pmt.intern("gps_ok")
-        self.message_port_register_in(self._p)
-        self.message_port_register_out(self._p)
-        self.set_msg_handler(self._p, self._on_telemetry)
         self.held_back = 0
 
     def _on_telemetry(self, msg):
@@ -95,22 +94,18 @@ class FixGate(gr.basic_block):
         self.message_port_pub(self._p, msg)
 
 
-class PaceGate(gr.basic_block):
+class PaceGate(_TelemetryGate):
     """Telemetry on its way to twin_source, held back while the mission's thread is more than ``lead_s`` of
     mission time behind it (at most ``max_wait_s`` of wall time per message). The twin waits for telemetry
     before each chunk, so on a busy machine the simulated clock cannot run away from the mission: an estimate
     at a mark sees the samples up to the mark, not those of the seconds after it."""
 
     def __init__(self, mission, lead_s: float = 0.5, max_wait_s: float = 2.0):
-        gr.basic_block.__init__(self, name="afar_pace_gate", in_sig=None, out_sig=None)
+        super().__init__("afar_pace_gate")
         self.mission = mission
         self.lead_s = float(lead_s)
         self.max_wait_s = float(max_wait_s)
-        self._p = pmt.intern("telemetry")
         self._t = pmt.intern("t")
-        self.message_port_register_in(self._p)
-        self.message_port_register_out(self._p)
-        self.set_msg_handler(self._p, self._on_telemetry)
         self.held_s = 0.0
         self._stopping = False
 
