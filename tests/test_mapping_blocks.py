@@ -158,3 +158,20 @@ def test_readings_without_any_telemetry_are_judged_after_the_wall_timeout():
     c = filt.counts()
     assert c["no_telemetry"] == 90 and c["used"] == 0
     assert all(not s["accepted"] for s in _messages(dbg))
+
+
+def test_mission_control_counts_a_malformed_message_and_keeps_running(tmp_path):
+    tb = gr.top_block()
+    mc = afar_blocks.mission_control("lawnmower", log_path=str(tmp_path / "m.jsonl"))
+    dbg = blocks.message_debug()
+    tb.msg_connect(mc, "status", dbg, "store")
+    tb.start()
+    mc._post(pmt.intern("telemetry"), pmt.intern("not a dict"))
+    deadline = time.time() + 10
+    while time.time() < deadline and mc.errors < 1:
+        time.sleep(0.02)
+    alive = mc._thread is not None and mc._thread.is_alive()
+    tb.stop()
+    tb.wait()
+    assert mc.errors == 1 and "telemetry: expected a PMT dict" in mc.last_error, mc.last_error
+    assert alive and mc._thread is None

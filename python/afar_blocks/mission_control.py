@@ -18,7 +18,7 @@ from gnuradio import gr
 from .core.clock import WallClock
 from .core.jsonlog import JsonLinesWriter
 from .core.mission import Mission, MissionConfig
-from .pmtutil import from_pmt, to_pmt
+from .pmtutil import STOP, QueuedHandlers, to_pmt
 
 IN_PORTS = ("telemetry", "sample", "status")
 OUT_PORTS = ("command", "target", "control", "estimate", "map", "status")
@@ -29,10 +29,12 @@ def _flat(msg: dict) -> dict:
     return {k: (float("nan") if v is None else v) for k, v in msg.items()}
 
 
-class mission_control(gr.basic_block):
+class mission_control(QueuedHandlers, gr.basic_block):
     """The mission. ``strategy``: a Strategy object, or a preset name ("default", "paper", "lawnmower")
     built by :func:`afar_blocks.core.strategies.make_strategy` with ``config`` (a dict or a JSON/TOML file
     path whose sections override any parameter). ``clock``: the mission clock (default WallClock)."""
+
+    _thread_name = "afar-mission"
 
     def __init__(self, strategy="default", config="", clock=None, tick_hz: float = 10.0, log_path: str = "",
                  rover_hint=None, field=None, mission=None):
@@ -51,9 +53,8 @@ class mission_control(gr.basic_block):
         if mission is not None and self._log is not None:
             mission.log = self._log
         self.tick_s = 1.0 / float(tick_hz)
-        self._q = queue.SimpleQueue()
+        self._init_queue(max_queue=100000)
         self._stop = threading.Event()
-        self._thread = None
         self._lock = threading.Lock()
         for name in IN_PORTS:
             self.message_port_register_in(pmt.intern(name))
@@ -62,36 +63,26 @@ class mission_control(gr.basic_block):
         self.set_msg_handler(pmt.intern("telemetry"), self._on_telemetry)
         self.set_msg_handler(pmt.intern("sample"), self._on_sample)
         self.set_msg_handler(pmt.intern("status"), self._on_status)
-        self.bad_messages = 0
         self.outputs = {name: 0 for name in OUT_PORTS}
 
-    # handlers: convert and enqueue only
-    def _enqueue(self, kind, msg):
-        try:
-            self._q.put((kind, from_pmt(msg)))
-        except ValueError:
-            self.bad_messages += 1
-
+    # handlers: convert and enqueue only (QueuedHandlers._put; a malformed message counts in errors)
     def _on_telemetry(self, msg):
-        self._enqueue("telemetry", msg)
+        self._put("telemetry", msg)
 
     def _on_sample(self, msg):
-        self._enqueue("sample", msg)
+        self._put("sample", msg)
 
     def _on_status(self, msg):
-        self._enqueue("status", msg)
+        self._put("status", msg)
 
     # the mission's thread
     def start(self):
         self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="afar-mission", daemon=True)
-        self._thread.start()
-        return True
+        return QueuedHandlers.start(self)
 
     def stop(self):
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
+        QueuedHandlers.stop(self)
         if self._log is not None:
             self._log.close()
         return True
@@ -101,9 +92,12 @@ class mission_control(gr.basic_block):
         while not self._stop.is_set():
             while True:
                 try:
-                    kind, msg = self._q.get_nowait()
+                    item = self._q.get_nowait()
                 except queue.Empty:
                     break
+                if item is STOP:
+                    return
+                kind, msg = item
                 with self._lock:
                     if kind == "telemetry":
                         m.on_telemetry(msg)
