@@ -320,6 +320,25 @@ def test_replay_flowgraph_runs_headless(tmp_path, venv_python):
     assert res.stdout.count("delay_samples") == 5
 
 
+def test_cfile_replay_flowgraph_runs_headless(tmp_path, venv_python):
+    """grc/afar_replay_cfile.grc: the AFAR Complex File Source at the rate given, through the sounder."""
+    path = tmp_path / "fg.cfile"
+    noisy_pilot(5, snr_db=10.0).astype(np.complex64).tofile(path)
+    env = dict(os.environ, GRC_BLOCKS_PATH=str(REPO / "grc"))
+    res = subprocess.run([venv_python, "/usr/bin/grcc", "-o", str(tmp_path), str(REPO / "grc" / "afar_replay_cfile.grc")],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stdout + res.stderr
+    res = subprocess.run([venv_python, str(tmp_path / "afar_replay_cfile_fg.py"), "--recording", str(path),
+                          "--samp-rate", str(FS), "--out-prefix", str(tmp_path / "out")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    power = np.fromfile(tmp_path / "out_power_db.f32", np.float32)
+    quality = np.fromfile(tmp_path / "out_quality_db.f32", np.float32)
+    assert power.size == quality.size == 5
+    assert np.all(quality[3:] > 65)  # locked on a 10 dB pilot: near AERPAW's clean 72 dB
+    assert res.stdout.count("delay_samples") == 5
+
+
 def test_replay_flight_hook(tmp_path, venv_python):
     """--flight is handed to afar_blocks.apps.replay_flight (issue 3); until it exists, a clear error."""
     from importlib.util import find_spec
