@@ -303,18 +303,22 @@ def test_record_top_block_with_a_stand_in_for_the_b210(tmp_path):
     assert snd_t[3] == pytest.approx(t0s + t0f + (gap_at + lost) / FS + 0.5 * PERIOD_S, abs=1e-6)
 
 
-def test_replay_flowgraph_runs_headless(tmp_path, venv_python):
-    rec = recording.write_sigmf(tmp_path / "fg", noisy_pilot(5, snr_db=10.0), FS, rx_time=(1_700_000_300, 0.0))
+def _run_replay_flowgraph(tmp_path, venv_python, name, *args):
+    """grcc grc/NAME.grc, run NAME_fg.py headless with ARGS; (its result, power_db, quality_db streams)."""
     env = dict(os.environ, GRC_BLOCKS_PATH=str(REPO / "grc"))
-    res = subprocess.run([venv_python, "/usr/bin/grcc", "-o", str(tmp_path), str(REPO / "grc" / "afar_replay.grc")],
+    res = subprocess.run([venv_python, "/usr/bin/grcc", "-o", str(tmp_path), str(REPO / "grc" / f"{name}.grc")],
                          env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stdout + res.stderr
-    script = tmp_path / "afar_replay_fg.py"
-    res = subprocess.run([venv_python, str(script), "--recording", str(rec.meta_path), "--out-prefix",
+    res = subprocess.run([venv_python, str(tmp_path / f"{name}_fg.py"), *map(str, args), "--out-prefix",
                           str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
-    power = np.fromfile(tmp_path / "out_power_db.f32", np.float32)
-    quality = np.fromfile(tmp_path / "out_quality_db.f32", np.float32)
+    return (res, np.fromfile(tmp_path / "out_power_db.f32", np.float32),
+            np.fromfile(tmp_path / "out_quality_db.f32", np.float32))
+
+
+def test_replay_flowgraph_runs_headless(tmp_path, venv_python):
+    rec = recording.write_sigmf(tmp_path / "fg", noisy_pilot(5, snr_db=10.0), FS, rx_time=(1_700_000_300, 0.0))
+    res, power, quality = _run_replay_flowgraph(tmp_path, venv_python, "afar_replay", "--recording", rec.meta_path)
     assert power.size == quality.size == 5
     assert np.all(quality[3:] > 65)  # locked on a 10 dB pilot: near AERPAW's clean 72 dB
     assert res.stdout.count("delay_samples") == 5
@@ -324,16 +328,8 @@ def test_cfile_replay_flowgraph_runs_headless(tmp_path, venv_python):
     """grc/afar_replay_cfile.grc: the AFAR Complex File Source at the rate given, through the sounder."""
     path = tmp_path / "fg.cfile"
     noisy_pilot(5, snr_db=10.0).astype(np.complex64).tofile(path)
-    env = dict(os.environ, GRC_BLOCKS_PATH=str(REPO / "grc"))
-    res = subprocess.run([venv_python, "/usr/bin/grcc", "-o", str(tmp_path), str(REPO / "grc" / "afar_replay_cfile.grc")],
-                         env=env, capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stdout + res.stderr
-    res = subprocess.run([venv_python, str(tmp_path / "afar_replay_cfile_fg.py"), "--recording", str(path),
-                          "--samp-rate", str(FS), "--out-prefix", str(tmp_path / "out")],
-                         capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    power = np.fromfile(tmp_path / "out_power_db.f32", np.float32)
-    quality = np.fromfile(tmp_path / "out_quality_db.f32", np.float32)
+    res, power, quality = _run_replay_flowgraph(tmp_path, venv_python, "afar_replay_cfile", "--recording", path,
+                                                "--samp-rate", FS)
     assert power.size == quality.size == 5
     assert np.all(quality[3:] > 65)  # locked on a 10 dB pilot: near AERPAW's clean 72 dB
     assert res.stdout.count("delay_samples") == 5
