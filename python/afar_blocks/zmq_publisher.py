@@ -24,6 +24,10 @@ class zmq_publisher(gr.basic_block):
         except ValueError:
             self.errors += 1
 
+    def publish(self, topic: str, msg: dict) -> bool:
+        """Publish a dict from Python (the flowgraph's owner: e.g. the twin's truth), beside the ports'."""
+        return self._pub.publish(topic, msg)
+
     @property
     def sent(self):
         return self._pub.sent

@@ -381,11 +381,15 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
     t_begin = tb.now()
     end_reason = "done"
     last_prog = 0.0
+    next_truth = -math.inf
     try:
         while True:
             if stop.wait(0.25):
                 end_reason = "signal"
                 break
+            if tb.chain.publisher is not None and tb.now() >= next_truth:  # the truth, for monitors
+                next_truth = tb.now() + TRUTH_EVERY_S
+                tb.chain.publisher.publish("status", truth_status(tb.now(), s["rover"]))
             while True:
                 try:
                     kind, msg = events.get_nowait()
@@ -467,6 +471,59 @@ def _print_summary(pr, res, st):
         pr.line(ln, always=True)
 
 
+TRUTH_EVERY_S = 5.0  # the twin's rover position, repeated on the status topic for monitors that join late
+
+
+def truth_status(t, rover) -> dict:
+    """The status message saying where the simulated transmitter is (a monitor draws it as the truth)."""
+    return {"t": float(t), "source": "twin", "event": "truth", "lat": float(rover[0]), "lon": float(rover[1])}
+
+
+class _PacedPublisher:
+    """The reading-level mission's publisher: what the IQ-level flowgraph publishes, on the same topics, with
+    the twin's truth every TRUTH_EVERY_S; at most ``speedup`` x real time (0: as fast as it goes)."""
+
+    def __init__(self, pub, rover, speedup):
+        self.pub, self.rover, self.speedup = pub, rover, float(speedup)
+        self.endpoint = pub.endpoint
+        self._wall0 = time.monotonic()
+        self._next_truth = -math.inf
+
+    def __call__(self, topic, msg):
+        t = msg.get("t")
+        if topic == "telemetry" and isinstance(t, (int, float)) and math.isfinite(t):
+            if t >= self._next_truth:
+                self._next_truth = t + TRUTH_EVERY_S
+                self.pub.publish("status", truth_status(t, self.rover))
+            if self.speedup > 0:
+                ahead = t / self.speedup - (time.monotonic() - self._wall0)
+                if ahead > 0:
+                    time.sleep(ahead)
+        self.pub.publish(topic, msg)
+
+    def close(self):
+        self.pub.close()
+
+
+def _readings_publisher(args, s, pr):
+    """A ZMQ publisher for the reading-level mission (None with --zmq none); another free loopback port when
+    the default one is taken, as the IQ level does."""
+    from ..core.publisher import JsonPublisher
+    zmq = None if str(args.zmq).lower() in ("none", "", "off") else args.zmq
+    if zmq is None:
+        return None
+    try:
+        pub = JsonPublisher(zmq, allow_remote=args.allow_remote)
+    except ValueError as exc:
+        if zmq != build_parser().get_default("zmq") or "cannot bind" not in str(exc):
+            raise
+        pub = JsonPublisher("tcp://127.0.0.1:*")
+    pr.line(f"{PROG}: publishing on ZMQ {pub.endpoint}" + (f" at most x{args.speedup:g} real time"
+                                                           if args.speedup > 0 else ""), always=True)
+    time.sleep(0.3)  # PUB/SUB: give a waiting monitor time to connect before the first messages
+    return _PacedPublisher(pub, s["rover"], args.speedup)
+
+
 def _run_readings(args, s, rec, pr) -> int:
     from ..core.strategies import filter_preset_for, make_strategy
     from ..sim.runner import run_mission
@@ -493,10 +550,15 @@ def _run_readings(args, s, rec, pr) -> int:
         faults.append(g)
         rec.write({"kind": "fault", "t": g["t"], "t_mission": f["t"], "fault": f["kind"], "duration_s": f["duration_s"],
                    **({"inr_db": g["inr_db"]} if "inr_db" in g else {})})
+    pub = _readings_publisher(args, s, pr)
     wall0 = time.monotonic()
-    r = run_mission(strategy, rover=s["rover"], seed=s["seed"], mission_cfg=cfg.get("mission"),
-                    filter_preset=filter_preset_for(s["preset"]), filter_overrides=cfg.get("filter"),
-                    faults=faults, log=rec.log, keep_samples=True)
+    try:
+        r = run_mission(strategy, rover=s["rover"], seed=s["seed"], mission_cfg=cfg.get("mission"),
+                        filter_preset=filter_preset_for(s["preset"]), filter_overrides=cfg.get("filter"),
+                        faults=faults, log=rec.log, keep_samples=True, publish=pub)
+    finally:
+        if pub is not None:
+            pub.close()
     wall = time.monotonic() - wall0
     for smp in r["samples"]:
         rec.on_sample(smp)

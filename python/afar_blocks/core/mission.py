@@ -482,7 +482,7 @@ class Mission:
 
     def _status(self, event, detail, **kw):
         return {"t": self.t, "source": "mission", "event": event, "detail": detail,
-                "t_mission": self._tm(), "phase": self.phase, **kw}
+                "t_mission": self._tm(), "phase": self.phase, "marks_s": list(self.cfg.marks_s), **kw}
 
     def _error(self, where, exc):
         self.errors += 1

@@ -71,9 +71,14 @@ class JsonPublisher:
 
 
 class JsonSubscriber:
-    def __init__(self, endpoint: str = "tcp://127.0.0.1:5556", topics=("",)):
+    """A SUB socket on ``endpoint`` for ``topics`` (prefixes; "" is all). Its receive queue holds ``hwm``
+    messages (100000 by default, against ZMQ's 1000): a monitor busy drawing a frame, or a reading-level
+    mission publishing a whole flight in seconds, does not lose messages."""
+
+    def __init__(self, endpoint: str = "tcp://127.0.0.1:5556", topics=("",), hwm: int = 100000):
         self._sock = zmq.Context.instance().socket(zmq.SUB)
         self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.RCVHWM, int(hwm))
         for t in topics:
             self._sock.setsockopt(zmq.SUBSCRIBE, t.encode())
         self._sock.connect(endpoint)

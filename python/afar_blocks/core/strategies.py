@@ -20,6 +20,7 @@ import threading
 import numpy as np
 
 from .baselines import mle_logdistance, samples_arrays
+from .credible import posterior_credible
 from .field import AFAR_FIELD, Field
 from .geodesy import distance_m
 from .mission import Leg, Strategy
@@ -112,9 +113,13 @@ class RadioMapStrategy(Strategy):
     def snapshot(self, t_mission: float) -> dict | None:
         with self.lock:
             pred = self.map.predict("rover")
+            cred = posterior_credible(self.map) if pred is not None else None
         if pred is None:
             return None
-        return _map_message(t_mission, self.field.rover_box, pred, self.map)
+        msg = _map_message(t_mission, self.field.rover_box, pred, self.map)
+        if msg is not None and cred is not None:
+            msg["credible"] = cred  # the posterior's HPD levels, for the monitor's 50/90 % regions
+        return msg
 
     def state(self) -> dict:
         return {"preset": self.preset, "samples": len(self.samples), "refits": self.refits,

@@ -41,9 +41,13 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
                 filter_preset: str = "default", filter_overrides: dict | None = None,
                 channel_overrides: dict | None = None, faults=(), log=None, dt: float = 0.1,
                 physics_hz: float = 20.0, t_max: float | None = None, keep_samples: bool = True,
-                path_hz: float = 1.0, batch_s: float = 1.0) -> dict:
+                path_hz: float = 1.0, batch_s: float = 1.0, publish=None) -> dict:
     """Fly one mission; returns a JSON-able dict: the estimates at the marks with their errors, the path flown
-    (``path_hz``), the samples (when ``keep_samples``), counters and wall time."""
+    (``path_hz``), the samples (when ``keep_samples``), counters and wall time.
+
+    ``publish``: an optional ``publish(topic, msg)`` (a :class:`~afar_blocks.core.publisher.JsonPublisher`'s)
+    given what the IQ-level flowgraph publishes, on the same topics: telemetry, status (the link's and the
+    mission's), sample, estimate, map and target."""
     wall0 = time.perf_counter()
     cfg = mission_cfg if isinstance(mission_cfg, MissionConfig) else MissionConfig.from_dict(mission_cfg)
     for f in faults:
@@ -92,6 +96,8 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
             if x.get("gps_ok", True):  # positions without a 3D fix are flagged: not used for readings
                 tel_batch.append((x["t"], x["lat"], x["lon"], x["alt_m"]))
             mission.on_telemetry(x)
+            if publish is not None:
+                publish("telemetry", x)
         if now >= next_batch:
             # The sounder's readings of the PN periods that ended since the last batch, at the drone's true
             # state (interpolated between physics steps), and the telemetry of that time, to the filter in
@@ -102,7 +108,8 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
             if tel_batch:
                 a = np.array(tel_batch)
                 tel_batch = []
-                _deliver(filt.add_telemetry(a[:, 0], a[:, 1], a[:, 2], a[:, 3]), mission, samples, keep_samples)
+                _deliver(filt.add_telemetry(a[:, 0], a[:, 1], a[:, 2], a[:, 3]), mission, samples, keep_samples,
+                         publish)
             if tr.size:
                 sa = np.array(states)
                 e, n, alt, pitch, roll = (np.interp(tr, sa[:, 0], sa[:, k]) for k in (1, 2, 3, 5, 6))
@@ -111,11 +118,15 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
                 r = twin.readings(tr, e, n, alt, yaw, pitch, roll)
                 if r["t"].size:
                     _deliver(filt.add_readings(r["t"], r["power_db"], r["quality_db"]), mission, samples,
-                             keep_samples)
+                             keep_samples, publish)
             states = states[-1:]
         for s_ in status:
             mission.on_status(s_)
+            if publish is not None:
+                publish("status", s_)
         for kind, msg in mission.tick(now):
+            if publish is not None and kind in _PUBLISHED:
+                publish(kind, msg)
             if kind == "command":
                 res = link.send_command(msg)
                 if not res["ok"]:
@@ -125,7 +136,7 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
                 if not res["ok"]:
                     mission.on_status(res)
             elif kind == "control":
-                _deliver(filt.control(msg), mission, samples, keep_samples)
+                _deliver(filt.control(msg), mission, samples, keep_samples, publish)
             elif kind == "estimate":
                 estimates.append(msg)
         if now >= next_path:
@@ -162,8 +173,13 @@ def bound_model(channel) -> dict:
     return out
 
 
-def _deliver(new, mission, store, keep):
+_PUBLISHED = ("status", "estimate", "map", "target")  # the mission's outputs the IQ-level flowgraph publishes
+
+
+def _deliver(new, mission, store, keep, publish=None):
     for s in new:
         mission.on_sample(s)
         if keep:
             store.append(s)
+        if publish is not None:
+            publish("sample", s)
