@@ -142,80 +142,82 @@ class MonitorState:
 
 
 class LiveView:
-    """The picture of a :class:`MonitorState`: the map axes (``ax``), its colour bar (``cax``) and the status
-    panel (``pax``). ``draw`` redraws all from the state; ``save`` writes a PNG."""
+    """The picture of a :class:`MonitorState`: the map axes (``ax``) with its colour bar (``cax``), a zoom
+    around the estimate (``zax``: the credible regions and the drone's circles are a few tens of metres across
+    late in a flight), the status panel (``pax``) and the legend under the map. ``draw`` redraws all from
+    the state; ``save`` writes a PNG."""
 
     def __init__(self, field=AFAR_FIELD, interactive=True):
         import matplotlib
         if not interactive:
             matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from mpl_toolkits.axes_grid1 import make_axes_locatable
+
         from .plots import launch_frame
         self.plt = plt
         self.field = field
         self.frame = launch_frame(field)
-        from mpl_toolkits.axes_grid1 import make_axes_locatable
-        self.fig = plt.figure(figsize=(13.5, 7.8))
-        gs = self.fig.add_gridspec(1, 2, width_ratios=[2.2, 1.0], left=0.06, right=0.99, bottom=0.07, top=0.92,
-                                   wspace=0.16)
-        self.ax = self.fig.add_subplot(gs[0, 0])
+        self.fig = plt.figure(figsize=(14.0, 8.4))
+        self.ax = self.fig.add_axes([0.055, 0.2, 0.55, 0.72])
         self.cax = make_axes_locatable(self.ax).append_axes("right", size="3%", pad=0.08)
-        self.pax = self.fig.add_subplot(gs[0, 1])
+        self.zax = self.fig.add_axes([0.705, 0.53, 0.27, 0.39])
+        self.pax = self.fig.add_axes([0.67, 0.01, 0.33, 0.44])
         if interactive:
             plt.ion()
             plt.show(block=False)
 
-    def draw(self, st: MonitorState):
+    def _map_layers(self, st):
+        """(mu grid E, N, mu) of the last map message in the view's frame, or None; (E, N, level) of its credible
+        region, or None."""
         import numpy as np
-        from matplotlib.cm import ScalarMappable
-        from matplotlib.patches import FancyArrow
 
         from ..core.credible import credible_grid
         from ..core.geodesy import EnuFrame
-        from . import plots
-        ax, fr, field = self.ax, self.frame, self.field
-        for a in (ax, self.cax, self.pax):
-            a.clear()
-        plots.setup_axes(ax, field, fr)
-        mu = None
+        fr, mu, cred = self.frame, None, None
         if st.map and st.map.get("mu"):
             try:
-                mu = np.asarray(st.map["mu"], float)
+                z = np.asarray(st.map["mu"], float)
                 b = st.map["box"]
-                la = np.linspace(b["lat_min"], b["lat_max"], mu.shape[0])
-                lo = np.linspace(b["lon_min"], b["lon_max"], mu.shape[1])
-                LO, LA = np.meshgrid(lo, la)
+                LO, LA = np.meshgrid(np.linspace(b["lon_min"], b["lon_max"], z.shape[1]),
+                                     np.linspace(b["lat_min"], b["lat_max"], z.shape[0]))
                 ME, MN = fr.to_en(LA, LO)
+                mu = (ME, MN, z)
             except (KeyError, TypeError, ValueError, IndexError):
                 st.errors += 1
-                mu = None
-        sp = np.array([_num(s.get("power_db")) for s in st.samples if s.get("kind") in (None, "measured",
-                                                                                         "saturated")])
-        norm = plots.power_norm(mu, sp)
-        if mu is not None:
-            ax.pcolormesh(ME, MN, mu, shading="auto", cmap=plots.POWER_CMAP, norm=norm, alpha=0.75, zorder=1)
-        cred = (st.map or {}).get("credible")
-        if cred:
+        if st.map and st.map.get("credible"):
             try:
-                origin, ce, cn, lev = credible_grid(cred)
+                origin, ce, cn, lev = credible_grid(st.map["credible"])
                 CE, CN = np.meshgrid(ce, cn)
                 la, lo = EnuFrame(*origin).to_latlon(CE, CN)
                 PE, PN = fr.to_en(la, lo)
-                plots.draw_credible(ax, PE, PN, lev)
+                cred = (PE, PN, lev)
             except ValueError:
                 st.errors += 1
+        return mu, cred
+
+    def _scene(self, ax, st, mu, cred, norm, zoom=False):
+        """Everything on the map, on ``ax`` (the main map, or the zoom)."""
+        import numpy as np
+        from matplotlib.patches import FancyArrow
+
+        from . import plots
+        fr, field = self.frame, self.field
+        if mu is not None:
+            ax.pcolormesh(*mu, shading="auto", cmap=plots.POWER_CMAP, norm=norm, alpha=0.75, zorder=1)
+        if cred is not None:
+            plots.draw_credible(ax, *cred, labels=not zoom)
         if st.path:
             p = np.array(st.path)
             plots.draw_track(ax, fr, p[:, 0], p[:, 1])
         plots.draw_boxes(ax, field, fr)
-        sc = plots.draw_samples(ax, fr, st.samples, norm)
-        self.fig.colorbar(sc if sc is not None else ScalarMappable(norm=norm, cmap=plots.POWER_CMAP), cax=self.cax,
-                          label="power (dB): samples" + (" and map mean" if mu is not None else ""))
+        sc = plots.draw_samples(ax, fr, st.samples, norm, size=40 if zoom else 16)
         for name, e in sorted(st.marks.items(), key=lambda kv: _num(kv[1].get("t_mission"), 0)):
             if e is not st.live:
                 plots.draw_estimate(ax, fr, e, label=None, color="0.15", ms=9, circle=False)
                 ee, en = fr.to_en(e["lat"], e["lon"])
-                ax.annotate(name, (float(ee), float(en)), xytext=(6, -10), textcoords="offset points", fontsize=8)
+                ax.annotate(name, (float(ee), float(en)), xytext=(6, -10), textcoords="offset points", fontsize=8,
+                            clip_on=True)
         if st.live is not None:
             lab = "estimate" + (f" ({st.live.get('mark')})" if st.live.get("mark") not in (None, "live") else "")
             plots.draw_estimate(ax, fr, st.live, label=lab)
@@ -230,18 +232,55 @@ class LiveView:
                     label="drone", gid="drone")
             hdg = _num(st.tel.get("heading_deg"))
             if math.isfinite(hdg):
-                L = 28.0
+                L = 10.0 if zoom else 28.0
                 ax.add_patch(FancyArrow(de, dn, L * math.sin(math.radians(hdg)), L * math.cos(math.radians(hdg)),
-                                        width=2.0, head_width=9.0, head_length=9.0, length_includes_head=True,
+                                        width=L / 14, head_width=L / 3, head_length=L / 3, length_includes_head=True,
                                         color="#00b7ff", ec="k", lw=0.8, zorder=9, gid="heading"))
+        return sc
+
+    def draw(self, st: MonitorState):
+        import numpy as np
+        from matplotlib.cm import ScalarMappable
+
+        from . import plots
+        ax, zax, fr = self.ax, self.zax, self.frame
+        for a in (ax, self.cax, zax, self.pax):
+            a.clear()
+        for lg in list(self.fig.legends):
+            lg.remove()
+        mu, cred = self._map_layers(st)
+        sp = np.array([_num(s.get("power_db")) for s in st.samples if s.get("kind") in (None, "measured",
+                                                                                         "saturated")])
+        norm = plots.power_norm(None if mu is None else mu[2], sp)
+        plots.setup_axes(ax, self.field, fr)
+        sc = self._scene(ax, st, mu, cred, norm)
+        self.fig.colorbar(sc if sc is not None else ScalarMappable(norm=norm, cmap=plots.POWER_CMAP), cax=self.cax,
+                          label="power (dB): samples" + (" and map mean" if mu is not None else ""))
+        # the zoom: around the estimate (else the drone), wide enough for the 90 % region and sigma_m
+        centre = st.live if st.live is not None else st.tel
+        half = 60.0
+        if st.live is not None:
+            half = float(np.clip(2.0 * _num(st.live.get("sigma_m"), 60.0), 25.0, 150.0))
+        if centre is not None:
+            ce, cn = (float(v) for v in fr.to_en(centre["lat"], centre["lon"]))
+            self._scene(zax, st, mu, cred, norm, zoom=True)
+            zax.set_xlim(ce - half, ce + half)
+            zax.set_ylim(cn - half, cn + half)
+            zax.set_title(f"zoom: {2 * half:.0f} m around the " + ("estimate" if st.live is not None else "drone"),
+                          fontsize=9)
+        else:
+            zax.set_title("zoom: no estimate yet", fontsize=9)
+        zax.set_aspect("equal")
+        zax.tick_params(labelsize=7)
+        zax.ticklabel_format(useOffset=False, style="plain")
+        zax.grid(True, color="0.85", lw=0.5)
         tm = st.t_mission()
         phase = st.phase or "-"
         self.fig.suptitle(f"gr-afar live   mission time {'-' if tm is None else f'{tm:.1f} s'}   phase "
                           f"{phase.upper()}", fontsize=13, fontweight="bold")
         self._panel(st)
         h, lab = ax.get_legend_handles_labels()
-        self.pax.legend(h, lab, loc="lower left", ncol=2, fontsize=8.5, framealpha=1.0, title="legend",
-                        title_fontsize=9)
+        self.fig.legend(h, lab, loc="lower left", bbox_to_anchor=(0.03, 0.0), ncol=5, fontsize=8.5, frameon=False)
         self.fig.canvas.draw_idle()
 
     def _panel(self, st: MonitorState):
@@ -305,16 +344,17 @@ class LiveView:
             lines.append(("MARKS" if i == 0 else "", txt))
         if st.truth is not None:
             lines.append(("TRUTH", f"{st.truth[0]:.6f}, {st.truth[1]:.6f} (twin)"))
+        dy = 1.0 / (len(lines) + 0.35 * sum(1 for h, _ in lines if h) + 0.3)
         y = 1.0
         for head, text in lines:
             if head:
-                y -= 0.012
+                y -= 0.35 * dy
             alarm = "DOWN" in text or "LOST" in text or "NO FIX" in text or "SATURATED" in text
             pax.text(0.0, y, head, fontsize=9, fontweight="bold", family="monospace", va="top",
                      color="#b00020" if alarm else "k", transform=pax.transAxes)
             pax.text(0.24, y, text, fontsize=9, family="monospace", va="top", transform=pax.transAxes,
                      color="#b00020" if alarm else "k")
-            y -= 0.036
+            y -= dy
 
     def save(self, st, path):
         self.draw(st)

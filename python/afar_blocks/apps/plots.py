@@ -88,7 +88,7 @@ def power_norm(*arrays):
     return Normalize(float(lo), float(hi))
 
 
-def draw_samples(ax, frame, samples, norm, cmap=POWER_CMAP):
+def draw_samples(ax, frame, samples, norm, cmap=POWER_CMAP, size=16):
     """Samples (dicts with lat, lon, power_db, kind/accepted): measured and saturated ones coloured by power,
     pilot-lost (censored) ones grey crosses, rejected ones left out. Returns the scatter (for a colour bar)."""
     ok = [s for s in samples if finite_latlon(s.get("lat"), s.get("lon"))]
@@ -99,24 +99,26 @@ def draw_samples(ax, frame, samples, norm, cmap=POWER_CMAP):
     sc = None
     if meas:
         e, n = _en(frame, [s["lat"] for s in meas], [s["lon"] for s in meas])
-        sc = ax.scatter(e, n, c=[s["power_db"] for s in meas], cmap=cmap, norm=norm, s=22, edgecolors="k",
-                        linewidths=0.4, zorder=5, label="samples (power)")
+        sc = ax.scatter(e, n, c=[s["power_db"] for s in meas], cmap=cmap, norm=norm, s=size, edgecolors="k",
+                        linewidths=0.3, zorder=5, label="samples (power)")
     if lost:
         e, n = _en(frame, [s["lat"] for s in lost], [s["lon"] for s in lost])
-        ax.scatter(e, n, marker="x", c="k", s=30, linewidths=1.1, zorder=5, label="pilot lost")
+        ax.scatter(e, n, marker="x", c="k", s=1.6 * size, linewidths=1.0, zorder=5, label="pilot lost")
     return sc
 
 
-def draw_credible(ax, E, N, level, filled=True):
+def draw_credible(ax, E, N, level, filled=True, labels=True):
     """The 50 % and 90 % HPD regions from HPD ``level`` (0..1) on the grid E, N (metres, launch frame): contour
-    lines labelled on the map and in the legend, the 50 % region lightly shaded (``filled``)."""
+    lines above the samples, in the legend and (``labels``) labelled on the map, the 50 % region lightly
+    shaded (``filled``)."""
     from matplotlib.lines import Line2D
     if filled:
         ax.contourf(E, N, level, levels=[0.0, 0.5], colors=["w"], alpha=0.35, zorder=2)
     for lev, ls, label in CREDIBLE:
         cs = ax.contour(E, N, level, levels=[lev], colors=[CREDIBLE_COLOR], linestyles=[ls], linewidths=2.0,
-                        zorder=4)
-        ax.clabel(cs, fmt={lev: f"{lev:.0%}"}, fontsize=8, inline=True)
+                        zorder=6)
+        if labels:
+            ax.clabel(cs, fmt={lev: f"{lev:.0%}"}, fontsize=8, inline=True)
         ax.add_line(Line2D([], [], color=CREDIBLE_COLOR, ls=ls, lw=2.0, label=label))  # the legend's entry
 
 
@@ -147,10 +149,18 @@ def legend(ax, **kw):
 
 
 def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
-    """One PNG at ``path``: panels mu and sigma (when ``layers`` has views) and the posterior (when it has one),
-    or a single panel of the field without a map. Over each: both boxes, the ``track`` flown ((lat, lon) arrays;
-    else the samples' positions joined), the samples, the posterior's 50/90 % regions, the estimate with its
-    sigma circle, the truth."""
+    """One PNG at ``path`` of :func:`map_figure`."""
+    import matplotlib.pyplot as plt
+    fig = map_figure(title, field, layers, samples, est, truth, track)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def map_figure(title, field, layers, samples, est, truth=None, track=None):
+    """The mark picture (a matplotlib Figure, Agg): panels mu and sigma (when ``layers`` has views) and the
+    posterior (when it has one), or a single panel of the field without a map. Over each: both boxes, the
+    ``track`` flown ((lat, lon) arrays; else the samples' positions joined), the samples, the posterior's
+    50/90 % regions, the estimate with its sigma circle, the truth."""
     import warnings
 
     import matplotlib
@@ -163,7 +173,13 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
     post = (layers or {}).get("posterior")
     panels = (["mu", "sigma"] if views else ["field"]) + (["posterior"] if post is not None else [])
     warnings.filterwarnings("ignore", message="The input coordinates to pcolormesh")  # ENU of a lat/lon grid
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.6 * len(panels), 5.6), constrained_layout=True)
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 6.0), squeeze=False)
+    axes = list(axes[0])
+    fig.subplots_adjust(left=0.06 / len(panels) ** 0.5, right=0.96, top=0.9, bottom=0.2, wspace=0.4)
+
+    def colorbar(mappable, ax, label):  # beside its panel (equal aspect leaves a gap otherwise)
+        fig.colorbar(mappable, cax=make_axes_locatable(ax).append_axes("right", size="4%", pad=0.06), label=label)
     mus = [views[v]["mu"] for v in views]
     sp = [s.get("power_db") for s in samples if isinstance(s.get("power_db"), (int, float))]
     norm = power_norm(*(mus or [None]), np.asarray(sp, float) if sp else None)
@@ -175,13 +191,13 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
             cred = (PE, PN, hpd_levels(post["p"]))
         except ValueError:
             cred = None
-    for ax, what in zip(np.atleast_1d(axes), panels):
+    for ax, what in zip(axes, panels):
         setup_axes(ax, field, frame)
         if what == "posterior":
             p = post["p"]
             im = ax.pcolormesh(PE, PN, np.log10(np.maximum(p, 1e-12)), vmin=-8,
                                vmax=float(np.log10(max(p.max(), 1e-12))), shading="auto", cmap="magma", zorder=1)
-            fig.colorbar(im, ax=ax, label="log10 P(transmitter here)", shrink=0.8)
+            colorbar(im, ax, "log10 P(transmitter here)")
         elif what in ("mu", "sigma"):
             im = None
             for v in ("rover", "drone"):
@@ -194,7 +210,7 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
                 kw = dict(norm=norm, cmap=POWER_CMAP) if what == "mu" else dict(cmap="cividis")
                 im = ax.pcolormesh(E, N, z, shading="auto", alpha=0.85, zorder=1, **kw)
             if im is not None and what == "sigma":
-                fig.colorbar(im, ax=ax, label="power map sigma (dB)", shrink=0.8)
+                colorbar(im, ax, "power map sigma (dB)")
         if track is not None and len(track[0]):
             draw_track(ax, frame, track[0], track[1])
         elif samples:
@@ -203,9 +219,8 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
         sc = draw_samples(ax, frame, samples, norm)
         if what in ("mu", "field"):
             from matplotlib.cm import ScalarMappable
-            fig.colorbar(sc if sc is not None else ScalarMappable(norm=norm, cmap=POWER_CMAP), ax=ax,
-                         label="power (dB): map mean and samples" if what == "mu" else "sample power (dB)",
-                         shrink=0.8)
+            colorbar(sc if sc is not None else ScalarMappable(norm=norm, cmap=POWER_CMAP), ax,
+                     "power (dB): map mean and samples" if what == "mu" else "sample power (dB)")
         if cred is not None:
             draw_credible(ax, *cred, filled=what != "posterior")
         draw_estimate(ax, frame, est)
@@ -213,6 +228,7 @@ def plot_map(path, title, field, layers, samples, est, truth=None, track=None):
         ax.set_title({"mu": "power map: mean", "sigma": "power map: standard deviation",
                       "posterior": "transmitter posterior", "field": "path and samples"}[what], fontsize=10)
     fig.suptitle(title, fontsize=11)
-    legend(np.atleast_1d(axes)[0])
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    h, lab = axes[0].get_legend_handles_labels()  # under the panels: nothing of the map hidden
+    fig.legend(h, lab, loc="lower center", ncol=min(len(h), 4 if len(panels) < 2 else 6 if len(panels) < 3 else 10),
+               fontsize=8.5, frameon=False)
+    return fig

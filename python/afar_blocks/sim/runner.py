@@ -129,10 +129,14 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
                 publish(kind, msg)
             if kind == "command":
                 res = link.send_command(msg)
+                if publish is not None:
+                    publish("status", res)  # as the bridge reports what became of it
                 if not res["ok"]:
                     mission.on_status(res)
             elif kind == "target":
                 res = link.send_target(msg)
+                if publish is not None:
+                    publish("status", res)  # as the bridge reports what became of it
                 if not res["ok"]:
                     mission.on_status(res)
             elif kind == "control":
