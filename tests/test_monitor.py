@@ -102,7 +102,7 @@ def test_the_reading_level_publishes_what_the_iq_level_does(reading_stream, iq_s
         assert phases[-1] == "done" and "search" in phases
         # the default preset's map carries the posterior's credible levels, small
         cred = [m["credible"] for m in level["map"] if "credible" in m]
-        assert cred and all(len(json.dumps(c)) < 20000 for c in cred)
+        assert cred and all(len(json.dumps(c)) < 5000 for c in cred)
         # telemetry at the bridge's 10 Hz over the mission (from the first takeoff status to the end)
         tel = level["telemetry"]
         assert len(tel) >= 8 * (tel[-1]["t"] - tel[0]["t"])
@@ -298,13 +298,15 @@ def test_credible_payload_round_trip():
     E, N = np.meshgrid(e, n)
     p = np.exp(-((E - 100) ** 2 + (N - 200) ** 2) / (2 * 30.0 ** 2))
     pay = credible_payload(p, e, n, (35.7, -78.7), stride=2)
-    assert len(json.dumps(pay)) < 20000  # a few kB beside the map's mu and sigma
+    assert len(json.dumps(pay)) < 5000  # a few kB beside the map's ~30 kB of mu and sigma
     origin, ce, cn, lev = credible_grid(json.loads(json.dumps(pay)))
     assert origin == (35.7, -78.7) and lev.shape == (57, 58) and np.allclose(ce, e[::2], atol=0.05)
-    assert abs(lev - hpd_levels(p)[::2, ::2]).max() <= 0.005  # integer percent
+    assert abs(lev - hpd_levels(p)[::2, ::2]).max() <= 0.01 + 1e-9  # steps of 2 %
     with pytest.raises(ValueError):
         credible_payload(p, e[:-1], n, (35.7, -78.7))
     with pytest.raises(ValueError):
-        credible_grid({"origin": [1, 2], "e_m": [0, 1], "n_m": [0, 1], "level_pct": [[1, 2, 3]]})
+        credible_grid({"origin": [1, 2], "e_m": [0, 1], "n_m": [0, 1], "step": 0.02, "rows": ["###"]})
+    with pytest.raises(ValueError):
+        credible_grid({"origin": [1, 2], "e_m": [0, 1], "n_m": [0, 1], "step": 0.02, "rows": ["##", "#~"]})
     with pytest.raises(ValueError):
         credible_grid({"e_m": []})

@@ -258,9 +258,7 @@ class LiveView:
                           label="power (dB): samples" + (" and map mean" if mu is not None else ""))
         # the zoom: around the estimate (else the drone), wide enough for the 90 % region and sigma_m
         centre = st.live if st.live is not None else st.tel
-        half = 60.0
-        if st.live is not None:
-            half = float(np.clip(2.0 * _num(st.live.get("sigma_m"), 60.0), 25.0, 150.0))
+        half = plots.zoom_half_m(None if st.live is None else st.live.get("sigma_m"))
         if centre is not None:
             ce, cn = (float(v) for v in fr.to_en(centre["lat"], centre["lon"]))
             self._scene(zax, st, mu, cred, norm, zoom=True)
@@ -385,10 +383,7 @@ def read_stream(path):
 def _replay(args) -> int:
     try:
         stream = read_stream(args.replay)
-    except OSError as exc:
-        print(f"afar_monitor: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
+    except (OSError, ValueError) as exc:  # no such file, or not a recorded stream
         print(f"afar_monitor: {exc}", file=sys.stderr)
         return 2
     st = MonitorState()

@@ -44,6 +44,12 @@ def finite_latlon(lat, lon) -> bool:
     return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (lat, lon))
 
 
+def zoom_half_m(sigma_m) -> float:
+    """Half the width of a zoom around an estimate: 2 sigma_m, within 25..150 m (60 m without a sigma)."""
+    sig = sigma_m if isinstance(sigma_m, (int, float)) and math.isfinite(sigma_m) and sigma_m > 0 else 30.0
+    return float(min(max(2.0 * sig, 25.0), 150.0))
+
+
 def setup_axes(ax, field, frame):
     """Labels in metres, equal aspect, limits holding both boxes and the launch point, a light grid, the
     launch point marked."""
@@ -225,8 +231,15 @@ def map_figure(title, field, layers, samples, est, truth=None, track=None):
             draw_credible(ax, *cred, filled=what != "posterior")
         draw_estimate(ax, frame, est)
         draw_truth(ax, frame, truth)
-        ax.set_title({"mu": "power map: mean", "sigma": "power map: standard deviation",
-                      "posterior": "transmitter posterior", "field": "path and samples"}[what], fontsize=10)
+        name = {"mu": "power map: mean", "sigma": "power map: standard deviation",
+                "posterior": "transmitter posterior", "field": "path and samples"}[what]
+        if what == "posterior" and est is not None and finite_latlon(est.get("lat"), est.get("lon")):
+            half = zoom_half_m(est.get("sigma_m"))  # late in a flight the regions are tens of metres across
+            ee, en = (float(v) for v in _en(frame, est["lat"], est["lon"]))
+            ax.set_xlim(ee - half, ee + half)
+            ax.set_ylim(en - half, en + half)
+            name += f" (zoom: {2 * half:.0f} m around the estimate)"
+        ax.set_title(name, fontsize=10)
     fig.suptitle(title, fontsize=11)
     h, lab = axes[0].get_legend_handles_labels()  # under the panels: nothing of the map hidden
     fig.legend(h, lab, loc="lower center", ncol=min(len(h), 4 if len(panels) < 2 else 6 if len(panels) < 3 else 10),

@@ -4,7 +4,8 @@
 that contains the cell (the cells sorted by probability, most probable first, their masses summed): the 50 %
 credible region is where the level is <= 0.5, the 90 % one where it is <= 0.9, and a contour of the levels at
 0.5 and 0.9 draws both. :func:`credible_payload` makes that small enough to publish with a ``map`` message
-(integer percent on a coarser grid, a few kB of JSON), :func:`credible_grid` reads it back.
+(every other cell, in steps of 2 %, one printable character per cell: ~3.5 kB of JSON for the default map's
+115 x 113 candidates, against ~30 kB for its mu and sigma), :func:`credible_grid` reads it back.
 """
 from __future__ import annotations
 
@@ -25,19 +26,25 @@ def hpd_levels(p) -> np.ndarray:
     return np.minimum(lev, 1.0).reshape(p.shape)
 
 
+LEVEL_STEP = 0.02   # the published levels' resolution
+LEVEL_CODE0 = 35    # level k * LEVEL_STEP is the character chr(35 + k): '#' (0) .. 'U' (1.0), none JSON escapes
+
+
 def credible_payload(p, e_m, n_m, origin, stride: int = 2) -> dict:
     """The HPD levels of posterior ``p`` (rows south to north, columns west to east) on the regular grid of
     axes ``e_m`` (columns) and ``n_m`` (rows), metres in the ENU frame at ``origin`` (lat, lon), every
-    ``stride``-th cell, as integer percent: ``{"origin": [lat, lon], "e_m": [...], "n_m": [...],
-    "level_pct": [[...], ...]}``. The levels are computed on the full grid, then subsampled."""
+    ``stride``-th cell: ``{"origin": [lat, lon], "e_m": [...], "n_m": [...], "step": 0.02, "rows": ["...", ...]}``,
+    one string per row, the level of a cell ``(ord(char) - 35) * step``. The levels are computed on the full
+    grid, then subsampled."""
     lev = hpd_levels(p)
     e_m, n_m = np.asarray(e_m, float), np.asarray(n_m, float)
     if lev.shape != (n_m.size, e_m.size):
         raise ValueError(f"posterior of shape {lev.shape} on axes of {n_m.size} rows x {e_m.size} columns")
     s = max(1, int(stride))
+    k = np.rint(lev[::s, ::s] / LEVEL_STEP).astype(int) + LEVEL_CODE0
     return {"origin": [float(origin[0]), float(origin[1])], "e_m": np.round(e_m[::s], 1).tolist(),
-            "n_m": np.round(n_m[::s], 1).tolist(),
-            "level_pct": np.rint(100.0 * lev[::s, ::s]).astype(int).tolist()}
+            "n_m": np.round(n_m[::s], 1).tolist(), "step": LEVEL_STEP,
+            "rows": ["".join(map(chr, row)) for row in k.tolist()]}
 
 
 def credible_grid(payload) -> tuple:
@@ -47,10 +54,13 @@ def credible_grid(payload) -> tuple:
         origin = (float(payload["origin"][0]), float(payload["origin"][1]))
         e = np.asarray(payload["e_m"], float)
         n = np.asarray(payload["n_m"], float)
-        lev = np.asarray(payload["level_pct"], float) / 100.0
-    except (KeyError, TypeError, IndexError, ValueError) as exc:
+        rows = [np.frombuffer(r.encode("ascii"), np.uint8) for r in payload["rows"]]
+        if len({r.size for r in rows}) != 1:
+            raise ValueError("rows of different lengths")
+        lev = (np.array(rows, float) - LEVEL_CODE0) * float(payload["step"])
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError, UnicodeEncodeError) as exc:
         raise ValueError(f"malformed credible-region payload: {exc!r}") from None
-    if lev.shape != (n.size, e.size) or n.size < 2 or e.size < 2:
+    if lev.shape != (n.size, e.size) or n.size < 2 or e.size < 2 or lev.min() < 0 or lev.max() > 1.0 + 1e-9:
         raise ValueError(f"credible-region payload: levels {lev.shape} on axes {n.size} x {e.size}")
     return origin, e, n, lev
 
