@@ -18,6 +18,7 @@ set(GR_PKG_AFAR_DATA_DIR ${GR_PKG_DATA_DIR}/afar)
 set(GRC_BLOCKS_DIR ${GR_PKG_DATA_DIR}/grc/blocks)
 message(STATUS "gr-afar: Python package -> ${CMAKE_INSTALL_PREFIX}/${GR_PYTHON_DIR}/afar_blocks")
 message(STATUS "gr-afar: GRC blocks     -> ${CMAKE_INSTALL_PREFIX}/${GRC_BLOCKS_DIR}")
+include(${PROJECT_SOURCE_DIR}/cmake/AfarPyDeps.cmake)
 
 enable_testing()
 
