@@ -1,4 +1,5 @@
-# gr-afar. `make demo` flies a whole simulated mission; `make test` runs the tests. Both set up first.
+# gr-afar. `make demo` flies a whole simulated mission; `make test` runs the tests. Both set up first
+# (scripts/setup.sh); `make build` / `make install` are the plain CMake build.
 PY      := .venv/bin/python
 STAMP   := .venv/.afar-setup
 PYTEST  ?= $(PY) -m pytest
@@ -25,10 +26,13 @@ demo: setup
 bench: setup
 	$(PY) bench/run_all.py --out $(OUT)/bench
 
-# The GNU Radio out-of-tree build (installs the package, the GRC blocks and the apps under PREFIX).
+# The GNU Radio out-of-tree build (installs the package, the GRC blocks, the examples, the apps and the pinned PyPI
+# packages under PREFIX): CMake only, no venv. The wheels come from .venv/wheelhouse when scripts/setup.sh made it,
+# else pip fetches them from PyPI during the build (cmake/AfarPyDeps.cmake).
 PREFIX ?= /usr/local
-build: setup
-	cmake -S . -B build -DCMAKE_INSTALL_PREFIX=$(PREFIX)
+WHEELHOUSE ?= $(wildcard $(CURDIR)/.venv/wheelhouse)
+build:
+	cmake -S . -B build -DCMAKE_INSTALL_PREFIX=$(PREFIX) -DAFAR_WHEELHOUSE=$(WHEELHOUSE)
 	cmake --build build
 
 install: build

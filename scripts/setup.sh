@@ -10,6 +10,9 @@ DEBS=(gnuradio gnuradio-dev cmake g++ make pkg-config
       python3-venv python3-pip python3-numpy python3-scipy python3-sklearn python3-zmq python3-matplotlib
       python3-pytest python3-pytest-timeout python3-hypothesis python3-joblib python3-jsonschema python3-lxml
       python3-psutil)
+# gnuradio-companion's GUI (Gtk 3 and Pango through gi, which Debian's gnuradio only recommends), and Xvfb for the
+# tests that open it (tests/test_grc_gui.py)
+DEBS+=(gir1.2-gtk-3.0 gir1.2-pango-1.0 python3-gi python3-gi-cairo python3-cairo python3-yaml python3-mako xvfb xauth)
 
 missing=()
 for p in "${DEBS[@]}"; do
@@ -35,7 +38,10 @@ if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c "import gnuradio" 2>/dev/n
   rm -rf .venv
   "$SYSPY" -m venv --system-site-packages .venv
 fi
-.venv/bin/python -m pip install -q --no-deps --no-build-isolation -r requirements.txt
+# The pinned wheels are kept in .venv/wheelhouse: the venv installs from there, and so do the CMake build
+# (`make build` passes it as AFAR_WHEELHOUSE) and the install tests, without the network.
+.venv/bin/python -m pip wheel -q --no-deps --no-build-isolation -w .venv/wheelhouse -r requirements.txt
+.venv/bin/python -m pip install -q --no-deps --no-index --find-links .venv/wheelhouse -r requirements.txt
 
 # The package is used from the source tree: a .pth file puts python/ on the path of the venv.
 site=$(.venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")

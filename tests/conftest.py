@@ -26,3 +26,10 @@ def repo():
 def venv_python():
     py = REPO / ".venv" / "bin" / "python"
     return str(py if py.exists() else sys.executable)
+
+
+@pytest.fixture(scope="session")
+def installed(tmp_path_factory):
+    """gr-afar installed by CMake into a fresh prefix, once per session (tests/afar_install.py)."""
+    from afar_install import install
+    return install(tmp_path_factory.mktemp("install"))

@@ -1,10 +1,39 @@
 """Shared work of the two recording sources (sigmf_source, cfile_source): stream a validated
-core.recording.Recording, emitting its time stamps as UHD-style tags."""
+core.recording.Recording, emitting its time stamps as UHD-style tags; and the check of the path a GRC parameter
+gives them (a flowgraph run before its path is filled in: one line naming the parameter, nothing written)."""
+import os
+import sys
+
 import numpy as np
 import pmt
 from gnuradio import gr
 
-from .core.recording import to_complex64
+from .core.recording import RecordingError, open_cfile, open_sigmf, to_complex64
+
+
+def given_path(path, label, param):
+    """``path`` stripped, or RecordingError naming the GRC parameter to fill in (its ``label`` and ``param``, the id
+    or the command-line option) when it is empty: GRC's default for a file parameter, and a generated script's."""
+    text = "" if path is None else os.fspath(path).strip()
+    if not text:
+        raise RecordingError(f"the parameter '{label}' ({param}) is empty: fill in the path of the file to replay")
+    return text
+
+
+def require_recording(path, label, param, samp_rate=None):
+    """For a flowgraph's 'Init - Before Blocks' snippet: opens and validates the recording that the flowgraph's
+    parameter ``param`` names (SigMF; a raw .cfile when ``samp_rate`` is given) before any block is made, so that
+    the file sinks made next write nothing when it is empty, missing or bad. Failure ends the script as an argparse
+    usage error does: one line on stderr, ``PROG: error: ...`` naming the parameter, exit status 1 (SystemExit)."""
+    option = "--" + param.replace("_", "-")
+    try:
+        text = given_path(path, label, option)
+        return open_sigmf(text) if samp_rate is None else open_cfile(text, samp_rate)
+    except (RecordingError, OSError) as exc:
+        why = str(exc) if isinstance(exc, RecordingError) else f"{exc.filename or path}: {exc.strerror or exc}"
+        if not why.startswith("the parameter"):
+            why = f"the parameter '{label}' ({option}): {why}"
+        raise SystemExit(f"{os.path.basename(sys.argv[0]) or 'flowgraph'}: error: {why}") from None
 
 
 class RecordingSource(gr.sync_block):

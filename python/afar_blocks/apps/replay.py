@@ -56,10 +56,12 @@ def main(argv=None) -> int:
         return _flight(parser, argv)
     if rest:
         parser.error(f"unrecognized arguments: {' '.join(rest)}")
-    if args.recording is None:
-        parser.error("give a RECORDING to replay (or --flight FLIGHT.csv)")
-    if not args.out:
-        parser.error("give the readings CSV to write: -o READINGS.csv")
+    if args.recording is None or not args.recording.strip():
+        parser.error("give a RECORDING to replay (or --flight FLIGHT.csv)"
+                     + (": RECORDING is empty" if args.recording is not None else ""))
+    if not args.out or not args.out.strip():
+        parser.error("give the readings CSV to write: -o READINGS.csv"
+                     + (": OUT is empty" if args.out is not None else ""))
     try:
         return replay_recording(args)
     except RecordingError as exc:
