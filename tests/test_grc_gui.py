@@ -99,9 +99,12 @@ def _probe(paths, out_json, shots=None):
     return 1  # the window was closed before the pages were loaded
 
 
-def _overlap(a, b):
-    """Two rectangles (x0, y0, x1, y1) share an area (touching edges is fine)."""
-    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+GAP = 8  # px, GRC's grid: closer than that, a port seems to touch the next block and a connection disappears
+
+
+def _overlap(a, b, gap=GAP):
+    """Two rectangles (x0, y0, x1, y1) closer than ``gap`` to each other (or overlapping)."""
+    return a[0] < b[2] + gap and b[0] < a[2] + gap and a[1] < b[3] + gap and b[1] < a[3] + gap
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +141,7 @@ def test_every_example_opens_valid(gui_run):
 
 def test_no_block_covers_another(gui_run):
     """GRC's own geometry after drawing: a block's body with its ports, and its comment, clear of every other
-    block's body, ports and comment."""
+    block's body, ports and comment by at least one grid step."""
     data, _ = gui_run
     bad = []
     for page in data["pages"]:
@@ -148,7 +151,7 @@ def test_no_block_covers_another(gui_run):
                 for wa, ra in [("block", a["extent"])] + ([("comment", a["comment"])] if a["comment"] else []):
                     for wb, rb in [("block", b["extent"])] + ([("comment", b["comment"])] if b["comment"] else []):
                         if _overlap(ra, rb):
-                            bad.append(f"{Path(page['file']).name}: {a['name']} ({wa}) over {b['name']} ({wb})")
+                            bad.append(f"{Path(page['file']).name}: {a['name']} ({wa}) too close to {b['name']} ({wb})")
     assert not bad, "\n".join(bad)
 
 

@@ -8,6 +8,7 @@
 - the generated scripts of the hardware-free flowgraphs run (the two replays here, the mission in
   tests/test_sim_grc.py), and a replay run before its recording is filled in says so in one line and writes
   nothing."""
+import json
 import re
 import shutil
 import subprocess
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from afar_install import SYSPY
 
@@ -88,17 +90,17 @@ from gnuradio.grc.core.platform import Platform
 p = Platform(version=gr.version(), version_parts=(gr.major_version(), gr.api_version(), gr.minor_version()),
              prefs=gr.prefs())
 p.build_library()
-print(sorted(b.loaded_from for k, b in p.blocks.items() if k.startswith('afar_blocks_')))
+import json
+print(json.dumps(sorted(b.loaded_from for k, b in p.blocks.items() if k.startswith('afar_blocks_'))))
 """
     r = run([SYSPY, "-c", code], installed, tmp_path)
     assert r.returncode == 0, r.stderr
-    loaded = eval(r.stdout.strip().splitlines()[-1])  # a list of str printed by the line above
+    loaded = json.loads(r.stdout.strip().splitlines()[-1])
     assert loaded == sorted(str(installed.blocks / p.name) for p in (REPO / "grc").glob("*.block.yml"))
 
 
 def test_grcc_compiles_every_installed_example(generated):
     for fg in FLOWGRAPHS:
-        import yaml
         fg_id = yaml.safe_load(fg.read_text())["options"]["parameters"]["id"]
         assert (generated / f"{fg_id}.py").is_file(), f"{fg.name}: no {fg_id}.py"
 
@@ -106,9 +108,8 @@ def test_grcc_compiles_every_installed_example(generated):
 def test_generated_script_keeps_the_rover_coordinates(generated, installed, tmp_path):
     """GRC's Float parameters become eng_notation defaults rounded to 6 significant digits (35.7281: 3.7 m off);
     the rover's lat/lon must reach the script's argparse defaults, and the twin, with every digit of the .grc."""
-    import yaml
     data = yaml.safe_load((REPO / "grc" / "afar_sim_mission.grc").read_text())
-    want = {b["name"]: float(eval(b["parameters"]["value"])) for b in data["blocks"]
+    want = {b["name"]: float(b["parameters"]["value"].strip("'")) for b in data["blocks"]
             if b["name"] in ("rover_lat", "rover_lon")}
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import afar_sim_mission as m;"
             "a = m.argument_parser().parse_args([]); print(a.rover_lat, a.rover_lon)")
