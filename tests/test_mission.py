@@ -158,8 +158,23 @@ def test_failing_strategy_keeps_the_last_good_estimate():
 def test_marks_come_even_if_the_flight_ends_early():
     m = Mission(Scripted(wps=[]), {"end_s": 30})
     link, veh, tr = fly(m, t_max=700)
-    assert [e["mark"] for e in tr["estimates"] if e["mark"] != "live"] == ["3min", "10min"]
+    marks = [e for e in tr["estimates"] if e["mark"] != "live"]
+    assert [e["mark"] for e in marks] == ["3min", "10min"]
     assert m.done
+    # Landed long before 180 s (30 s of search, then RTL from over home: climb-out, loiter 5 s, 40 m down at
+    # 1.5 then 0.5 m/s, about 50 s): both marks are answered on landing, said to be early, and the flight
+    # (the loop above stops when the mission is done) ends there rather than at the 600-s mark.
+    assert all(e["early"] and "before the" in e["reason"] and e["t_mission"] < 150 for e in marks)
+    assert link.t - m.t0 < 150
+    assert not veh.state().armed
+
+
+def test_marks_due_during_the_flight_are_not_early():
+    m = Mission(Scripted(wps=WPS[:1]), {"end_s": 200})
+    link, veh, tr = fly(m, t_max=700)
+    marks = {e["mark"]: e for e in tr["estimates"] if e["mark"] != "live"}
+    assert "early" not in marks["3min"] and marks["3min"]["t_mission"] == pytest.approx(180.0, abs=0.2)
+    assert marks["10min"]["early"] and marks["10min"]["t_mission"] < 600.0 and m.done
 
 
 def test_config_overrides(tmp_path):

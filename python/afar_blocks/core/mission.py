@@ -10,7 +10,9 @@ Phases: ``preflight`` (wait for the link and a 3D fix) -> ``guided`` -> ``arm`` 
 timer starts when the drone first climbs above 1 m, as the AFAR records define takeoff) -> ``search`` (legs
 from the strategy: fly to a target, optionally hover for a sample, ask for the next) -> ``return`` (RTL or land
 once the last mark is past) -> ``done``. Estimates are published with mark ``"3min"``/``"10min"`` when the
-mission clock passes 180 s and 600 s, whatever the phase: an estimate is always given at each mark.
+mission clock passes 180 s and 600 s, whatever the phase: an estimate is always given at each mark. A mission
+that is done before a mark (a shorter search, ``end_s``) answers the marks still due at once, from what was
+measured, with ``early: true`` and a ``reason`` in the estimate; :attr:`Mission.done` then holds.
 
 Where the search goes is the strategy's business (:class:`Strategy`: the paper preset, our default, a
 lawnmower); the mission only sequences, times and guards:
@@ -411,11 +413,17 @@ class Mission:
         if tm is None:
             return
         for mark in self.cfg.marks_s:
-            if mark not in self.marks_done and tm >= mark:
+            # Once the mission is done (landed, or holding), nothing more will be measured: the marks still to
+            # come are answered at once from what was, and say so, rather than after minutes on the ground.
+            early = self.phase == "done" and tm < mark
+            if mark not in self.marks_done and (tm >= mark or early):
                 est = self._safe_estimate(mark)
                 msg = {"t_mission": float(tm), "lat": float(est["lat"]), "lon": float(est["lon"]),
                        "sigma_m": float(est.get("sigma_m", math.nan)), "mark": mark_name(mark), "mark_s": float(mark),
                        "samples": self.samples_in, "accepted": self.samples_accepted}
+                if early:
+                    msg.update(early=True, reason=f"mission done at {tm:.1f} s, before the {mark:g}-s mark: "
+                                                  "the estimate from what was measured")
                 self.marks_done[mark] = msg
                 self._emit("estimate", msg)
                 self._log({"kind": "estimate", **msg})
