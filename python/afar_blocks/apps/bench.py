@@ -17,7 +17,9 @@ the mark). Missions run in parallel over the machine's cores with joblib; ``--ba
 first K missions of the default strategy on the IQ-level twin (pn_sounder in a real flowgraph) to show the
 reading-level results hold.
 
-Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables.
+Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables, once the whole
+run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
+(exit 0): the worker processes ended, no result file written (nothing half-written either).
 """
 from __future__ import annotations
 
@@ -380,12 +382,15 @@ def _write_json(path, obj):
         return
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(_jsonable(obj), indent=1, allow_nan=False))
+    tmp = p.with_name(p.name + ".part")  # whole or not at all: a stop mid-write leaves no half file
+    tmp.write_text(json.dumps(_jsonable(obj), indent=1, allow_nan=False))
+    os.replace(tmp, p)
 
 
 def main(argv=None) -> int:
     from ..core.paths import testbed_dir
-    ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0])
+    from .common import EXIT_STATUS, StopFlag, stopped_line
+    ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0], epilog=EXIT_STATUS)
     sub = ap.add_subparsers(dest="cmd", required=True)
     o = sub.add_parser("offline", help="every flight record of a folder through max, mle, paper and default")
     o.add_argument("dir", nargs="?", default=None, help="folder of flight records (default: the shared testbed)")
@@ -409,20 +414,30 @@ def main(argv=None) -> int:
     c.add_argument("--iq-subset", type=int, default=0, help="re-fly this many missions on the IQ-level twin")
     c.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.cmd == "closed-loop" and args.missions < 1:
+        ap.error("--missions must be at least 1")
+    stop = StopFlag(prog="afar_bench").install()
     try:
-        if args.cmd == "offline":
-            if args.dir is None:
-                args.dir = testbed_dir()
-            return run_offline(args)
-        if args.missions < 1:
-            ap.error("--missions must be at least 1")
-        return run_closed_loop(args)
+        # no flowgraph in this process: a signal interrupts the run at once (joblib then ends its workers)
+        with stop.interrupting():
+            if args.cmd == "offline":
+                if args.dir is None:
+                    args.dir = testbed_dir()
+                return run_offline(args)
+            return run_closed_loop(args)
     except KeyboardInterrupt:
-        print("afar_bench: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"afar_bench: {exc}", file=sys.stderr)
-        return 2
+        print(f"{stopped_line('afar_bench', stop)}: no results written", file=sys.stderr)
+        return 0
+    except Exception as exc:
+        if stop:  # a worker the same signal reached (its process group) fails the run: still a stop
+            print(f"{stopped_line('afar_bench', stop)}: no results written ({type(exc).__name__})", file=sys.stderr)
+            return 0
+        if isinstance(exc, (ValueError, FileNotFoundError)):
+            print(f"afar_bench: {exc}", file=sys.stderr)
+            return 2
+        raise
+    finally:
+        stop.restore()
 
 
 if __name__ == "__main__":

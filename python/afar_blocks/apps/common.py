@@ -1,35 +1,109 @@
-"""Shared pieces of the command-line programs: clean stop on SIGINT/SIGTERM, argument parsers for
-positions."""
+"""Shared pieces of the command-line programs: the clean stop on SIGINT/SIGTERM/SIGHUP and the exit status
+every app documents (:class:`StopFlag`, :data:`EXIT_STATUS`), argument parsers for positions and USRPs."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import signal
+import sys
 import threading
+import time
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+EXIT_STATUS = ("exit status: 0 when the work is done, and after a clean stop on SIGINT (Ctrl-C), SIGTERM or SIGHUP "
+               "(what is running is stopped and waited for, files flushed and closed); 1 an error at run time (or "
+               "a mission that could not be completed); 2 a bad command line or input; 128+N when signal N comes "
+               "again more than 2 s after the first, while stopping (exit at once, files as last flushed).")
 
 
 class StopFlag:
-    """Set by SIGINT/SIGTERM (first signal: stop cleanly; second: the default action)."""
+    """The one way every app stops on SIGINT, SIGTERM and SIGHUP.
 
-    def __init__(self):
+    The first signal sets the flag (``stop``, ``stop.wait(t)``, ``stop.signame``): the app's loop notices it,
+    stops its flowgraph, waits for it, closes its files and returns 0. The same signal delivered again within
+    ``grace_s`` is the same request (``timeout`` and a terminal send it to the process and then to its process
+    group: twice) and is ignored. A signal that comes later, while the app is still stopping, exits at once with
+    128+N through ``os._exit``: Python never unwinds with GNU Radio's threads still running (that is what gave
+    "terminate called" from a flowgraph thread), and the JSON-lines files are complete to their last line.
+
+    Inside ``with stop.interrupting():`` (work with no flowgraph and no thread of ours, such as the reading-level
+    mission) the first signal raises KeyboardInterrupt instead, so that a long computation ends at once.
+    ``install()`` takes the three signals; ``restore()`` (or leaving ``with StopFlag() as stop:``) gives them back."""
+
+    def __init__(self, grace_s: float = 2.0, prog: str = ""):
         self.event = threading.Event()
+        self.grace_s = float(grace_s)
+        self.prog = prog
+        self.signum = None
+        self._t_first = None
         self._old = {}
+        self._interrupt = 0
 
     def install(self):
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._old[sig] = signal.signal(sig, self._handler)
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handler)
         return self
 
+    def restore(self) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._old = {}
+
+    def __enter__(self):
+        return self.install()
+
+    def __exit__(self, *exc):
+        self.restore()
+        return False
+
+    @property
+    def signame(self) -> str:
+        return "" if self.signum is None else signal.Signals(self.signum).name
+
     def _handler(self, signum, frame):
+        now = time.monotonic()
+        if not self.event.is_set():
+            self.signum = signum
+            self._t_first = now
+            self.event.set()
+            if self._interrupt:
+                raise KeyboardInterrupt
+            return
+        if now - self._t_first < self.grace_s:
+            return  # the same request, delivered twice (to the process and to its group)
+        name = signal.Signals(signum).name
+        try:
+            sys.stdout.flush()
+            sys.stderr.write(f"{self.prog or 'afar'}: {name} again while stopping: exiting now\n")
+            sys.stderr.flush()
+        finally:
+            os._exit(128 + signum)
+
+    @contextlib.contextmanager
+    def interrupting(self):
+        """A block in which a stop signal raises KeyboardInterrupt (raised at once if one came before)."""
         if self.event.is_set():
-            signal.signal(signum, self._old.get(signum, signal.SIG_DFL))
             raise KeyboardInterrupt
-        self.event.set()
+        self._interrupt += 1
+        try:
+            yield self
+        finally:
+            self._interrupt -= 1
 
     def __bool__(self):
         return self.event.is_set()
 
     def wait(self, timeout=None) -> bool:
         return self.event.wait(timeout)
+
+
+def stopped_line(prog: str, stop: StopFlag) -> str:
+    """What an app says on stderr when a signal stopped it."""
+    return f"{prog}: stopped by {stop.signame or 'a signal'}"
 
 
 def latlon(text: str) -> tuple[float, float]:

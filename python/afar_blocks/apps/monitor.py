@@ -3,6 +3,8 @@
     afar_monitor                                  # window with the map, path, samples, estimate
     afar_monitor --print                          # one line per message
     afar_monitor --png out/live.png --every 5     # headless: a snapshot every 5 s
+
+Ctrl-C, SIGTERM and SIGHUP stop it cleanly (exit 0): the last snapshot written (--png), the socket closed.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import time
 
 from ..core.field import AFAR_FIELD
 from ..core.publisher import JsonSubscriber
-from .common import StopFlag
+from .common import EXIT_STATUS, StopFlag, stopped_line
 
 
 def _line(topic, msg) -> str:
@@ -87,7 +89,7 @@ class LiveMap:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="afar_monitor", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="afar_monitor", description=__doc__.split("\n")[0], epilog=EXIT_STATUS)
     ap.add_argument("--connect", default="tcp://127.0.0.1:5556", help="the publisher's endpoint")
     ap.add_argument("--topics", default="", help="comma-separated topics (default: all)")
     ap.add_argument("--print", dest="print_only", action="store_true", help="print messages, draw nothing")
@@ -96,17 +98,20 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     ap.add_argument("--count", type=int, default=0, help="stop after this many messages (0: no limit)")
     args = ap.parse_args(argv)
+    if not args.print_only and not args.png and not os.environ.get("DISPLAY"):
+        print("afar_monitor: no display; use --print or --png FILE", file=sys.stderr)
+        return 2
+    with StopFlag(prog="afar_monitor") as stop:
+        rc = _watch(args, stop)
+        if stop:
+            print(stopped_line("afar_monitor", stop), file=sys.stderr)
+        return rc
 
-    stop = StopFlag().install()
+
+def _watch(args, stop) -> int:
     topics = [t for t in args.topics.split(",") if t] or [""]
+    live = LiveMap(interactive=not args.png) if not args.print_only else None
     sub = JsonSubscriber(args.connect, topics)
-    live = None
-    if not args.print_only:
-        interactive = not args.png
-        if interactive and not os.environ.get("DISPLAY"):
-            print("afar_monitor: no display; use --print or --png FILE", file=sys.stderr)
-            return 2
-        live = LiveMap(interactive=interactive)
     t0 = time.monotonic()
     last_draw = 0.0
     n = 0
@@ -135,8 +140,6 @@ def main(argv=None) -> int:
                     live.plt.pause(0.01)
             if args.count and n >= args.count:
                 break
-    except KeyboardInterrupt:
-        pass
     finally:
         if live is not None and args.png:
             live.save(args.png)

@@ -7,8 +7,9 @@ Writes OUT.sigmf-data as it goes and OUT.sigmf-meta every 10 s and at the end. T
 host's UNIX time and streaming starts at a timed instant, so the first capture's core:datetime is the exact time
 of the first sample; every later rx_time tag (after an overflow, when samples were lost) starts a new capture
 with its own core:datetime, so a replay times every reading right. ci16_le (the default) stores the B210's
-samples as they come over the wire (sc16); cf32_le stores complex float32. Ctrl-C stops cleanly (the
-recording is complete up to that point). Replay it with ``afar_replay OUT -o READINGS.csv``.
+samples as they come over the wire (sc16); cf32_le stores complex float32. Ctrl-C, SIGTERM and SIGHUP stop
+cleanly (exit 0: the flowgraph stopped and waited for, the data flushed and the metadata written: the recording
+is complete up to that point). Replay it with ``afar_replay OUT -o READINGS.csv``.
 
 :class:`Recorder` is a ``gr.top_block`` whose source is a method (``make_source``), so that the tests can put a
 stand-in for the B210 in its place.
@@ -20,14 +21,14 @@ import sys
 
 from gnuradio import gr
 
-from .common import add_usrp_args, usrp_source
+from .common import EXIT_STATUS, StopFlag, add_usrp_args, stopped_line, usrp_source
 
 PROG = "afar_record"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Record a USRP B210 to SigMF with rx_time in the metadata.",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=EXIT_STATUS)
     p.add_argument("-o", "--out", required=True, help="recording base name (OUT.sigmf-meta, OUT.sigmf-data)")
     add_usrp_args(p)
     p.add_argument("--duration", type=float, default=None, help="seconds to record (default: until Ctrl-C)")
@@ -59,21 +60,29 @@ class Recorder(gr.top_block):
         return src
 
 
-def main(argv=None) -> int:
+def main(argv=None, flowgraph=None) -> int:
+    """The app; ``flowgraph`` (a Recorder subclass) is for the tests, which put a stand-in in place of the B210."""
     options = build_parser().parse_args(argv)
+    with StopFlag(prog=PROG) as stop:
+        return _main(options, flowgraph, stop)
+
+
+def _main(options, flowgraph, stop) -> int:
     from .sounder_io import run
     try:
-        tb = Recorder(options)
+        tb = (flowgraph or Recorder)(options)
     except (RuntimeError, ValueError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
     print(f"{PROG}: recording {options.freq / 1e9:.6f} GHz at {options.samp_rate:g} S/s, gain {options.gain:g} dB "
           f"to {tb.sink.writer.meta_path} ({options.datatype}); Ctrl-C stops", file=sys.stderr)
-    run(tb, duration=options.duration)
+    run(tb, duration=options.duration, stop=stop)
     tb.sink.close()
     w = tb.sink.writer
     print(f"{PROG}: {w.num_samples} samples ({w.num_samples / options.samp_rate:.1f} s), "
           f"{len(w.metadata()['captures'])} capture(s) in {w.meta_path}", file=sys.stderr)
+    if stop:
+        print(stopped_line(PROG, stop), file=sys.stderr)
     return 0
 
 

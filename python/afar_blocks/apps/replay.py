@@ -6,7 +6,8 @@ RECORDING is a SigMF recording (.sigmf-meta, .sigmf-data or their base name; cf3
 and capture times from its metadata) or a raw complex64 .cfile (give --samp-rate). The CSV has one row per PN
 period that gave a reading and one column per ``meas`` key (t, power_db, quality_db, snr_db, rss_dbfs, cfo_hz,
 delay_samples); windows of bad samples give no row and are counted in the summary on stderr. A progress line goes
-to stderr on long recordings. Ctrl-C stops cleanly (the CSV keeps every reading so far).
+to stderr on long recordings. Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0; the flowgraph stopped and waited
+for, the CSV flushed and closed with every reading so far).
 
     afar_replay --flight FLIGHT.csv -o ESTIMATES.json [...]
 
@@ -23,6 +24,7 @@ import sys
 import time
 
 from ..core.recording import RecordingError, is_sigmf
+from .common import EXIT_STATUS, StopFlag, stopped_line
 
 PROG = "afar_replay"
 
@@ -30,7 +32,7 @@ PROG = "afar_replay"
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Replay a recording through the PN sounder into a CSV of "
                                 "readings, or (--flight) a flight record through the radio map.",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=EXIT_STATUS)
     p.add_argument("recording", nargs="?", metavar="RECORDING",
                    help="SigMF recording (.sigmf-meta/.sigmf-data/base name) or raw complex64 .cfile")
     p.add_argument("-o", "--out", metavar="OUT", help="readings CSV (or, with --flight, estimates JSON)")
@@ -61,7 +63,8 @@ def main(argv=None) -> int:
     if not args.out:
         parser.error("give the readings CSV to write: -o READINGS.csv")
     try:
-        return replay_recording(args)
+        with StopFlag(prog=PROG) as stop:
+            return replay_recording(args, stop)
     except RecordingError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
@@ -80,7 +83,7 @@ def _flight(parser, argv) -> int:
     return importlib.import_module(name).main(argv)
 
 
-def replay_recording(args) -> int:
+def replay_recording(args, stop=None) -> int:
     """RECORDING -> sounder -> readings CSV, as a GNU Radio flowgraph (file source -> pn_sounder -> sink)."""
     from gnuradio import blocks, gr
 
@@ -119,7 +122,7 @@ def replay_recording(args) -> int:
         prog.show(f"{sig:.1f} of {rec.duration_s:.1f} s{pct}, {sink.count} readings, "
                   f"{sig / el if el > 0 else 0:.1f}x real time")
 
-    completed = run(tb, progress=progress if show else None)
+    completed = run(tb, progress=progress if show else None, stop=stop)
     sink.close()
     prog.end()
     el = time.monotonic() - t0
@@ -128,6 +131,8 @@ def replay_recording(args) -> int:
           f"{rec.duration_s:.2f} s of {rec.datatype} at {rec.samp_rate:g} S/s in {el:.1f} s; "
           f"{s.bad_samples} bad samples, {snd.dropped_periods()} periods without a reading"
           f"{'' if completed else ' (stopped early)'}; wrote {args.out}", file=sys.stderr)
+    if stop:
+        print(stopped_line(PROG, stop), file=sys.stderr)
     return 0
 
 

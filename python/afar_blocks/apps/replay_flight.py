@@ -13,13 +13,15 @@ The JSON holds ``estimates``: a list of {preset, mark_s, lat, lon, sigma_m, erro
 estimate, truth; for the default preset also the transmitter posterior).
 
 ``--config`` is a JSON file ``{"default": {"map": {...}, "filter": {...}}, "paper": {...}}`` of overrides.
+
+Ctrl-C, SIGTERM and SIGHUP stop the replay at once (exit 0; no flowgraph here): the estimates JSON is written
+only when the replay is whole.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
-import signal
 import sys
 import time
 from pathlib import Path
@@ -91,15 +93,20 @@ def plot_mark(path, preset, mark, radio_map, samples, est, truth, field):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    from .common import StopFlag, stopped_line
     args = build_parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    stop = StopFlag(prog=PROG).install()
     try:
-        return _run(args)
+        with stop.interrupting():  # pure numpy/sklearn work: a signal ends it at once
+            return _run(args)
     except KeyboardInterrupt:
+        print(stopped_line(PROG, stop), file=sys.stderr)
         return 0
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        stop.restore()
 
 
 def _run(args) -> int:

@@ -9,7 +9,8 @@
 Every PN period (32.76 ms) gives one reading, printed on stdout (unless --quiet), appended to --csv, and
 published as JSON on a ZMQ PUB socket (topic ``meas``, loopback unless --allow-remote) with --publish. The
 USRP's clock is set to the host's UNIX time at start, so the readings' ``t`` (from the rx_time tags) is UNIX time.
-Ctrl-C stops cleanly.
+Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0): the flowgraph stopped and waited for, the CSV and the mission's
+files flushed and closed.
 
 The mission (``--autopilot CONNECTION``, the flight controller's MAVLink: a serial device, ``udpin:...`` or
 ``tcp:...``): the readings go through sample_filter to mission_control, which flies the drone through
@@ -18,7 +19,10 @@ target through the geofence; all on the host's UNIX time, which the USRP's rx_ti
 log, readings, samples, estimates, path and map PNGs go to ``--out`` (afar_blocks.core.mission_record), and
 status, samples, estimates, maps and telemetry are published on ``--zmq`` for afar_monitor. ``--dry-run``
 builds all of it and connects to the autopilot (telemetry, the map from a pilot's own flight), but sends no
-command and no target: what the mission would have sent is logged (``dry_run`` records) and printed.
+command and no target: what the mission would have sent is logged (``dry_run`` records) and printed. Once the
+mission is done (landed with both estimates given; a shorter search answers the later marks on landing, marked
+early) afar_rx_usrp writes its files and exits 0: the flight is over, and the receiver has nothing left to do
+for it (keep recording with afar_record).
 
 For other programs: :class:`RxUsrp` is a ``gr.top_block`` whose pieces are methods, so that a subclass can swap
 the source (``make_source``; the tests put a file source in place of the B210) or add to what hangs off the
@@ -37,14 +41,15 @@ import time  # noqa: E402
 
 from gnuradio import blocks, gr  # noqa: E402
 
-from .common import add_usrp_args, usrp_source  # noqa: E402
+from .common import EXIT_STATUS, StopFlag, add_usrp_args, stopped_line, usrp_source  # noqa: E402
 
 PROG = "afar_rx_usrp"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="USRP B210 -> PN sounder: readings printed, written to CSV, "
-                                "published over ZMQ.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                "published over ZMQ.", formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                epilog=EXIT_STATUS)
     add_usrp_args(p)
     p.add_argument("--rx-gain-db", type=float, default=None,
                    help="gain subtracted from power_db as AERPAW did (default: --gain)")
@@ -147,10 +152,15 @@ class RxUsrp(gr.top_block):
 def main(argv=None, flowgraph=None) -> int:
     """The app; ``flowgraph`` (a RxUsrp subclass) is for the tests, which put a file in place of the B210."""
     options = build_parser().parse_args(argv)
-    from .sounder_io import run
     if options.dry_run and not options.autopilot:
         print(f"{PROG}: error: --dry-run needs --autopilot (it is the mission's dry run)", file=sys.stderr)
         return 2
+    with StopFlag(prog=PROG) as stop:  # a signal from here on stops cleanly, even before the flowgraph starts
+        return _main(options, flowgraph, stop)
+
+
+def _main(options, flowgraph, stop) -> int:
+    from .sounder_io import run
     try:
         tb = (flowgraph or RxUsrp)(options)
     except (RuntimeError, ValueError, OSError) as exc:
@@ -182,22 +192,25 @@ def main(argv=None, flowgraph=None) -> int:
                 print(f"{PROG}: wrote {p}", file=sys.stderr)
             if ch.mission.done and not getattr(tb, "_said_done", False):
                 tb._said_done = True
-                print(f"{PROG}: the mission is complete (landed, both estimates given): Ctrl-C to stop",
-                      file=sys.stderr)
-    run(tb, duration=options.duration, progress=progress, every=0.5)
+                print(f"{PROG}: the mission is complete (landed, every estimate given): stopping", file=sys.stderr)
+    until = None if tb.mission is None else (lambda: tb.mission.mission.done)
+    run(tb, duration=options.duration, progress=progress, every=0.5, stop=stop, until=until)
     tb.readings.close()
     if tb.mission is not None:
         from .plots import plot_map
         progress()
         m = tb.mission.mission
-        tb.recorder.write({"kind": "end", "t": tb.clock.now(), "done": m.done, "phase": m.phase})
-        res = tb.recorder.finish(dict(m.summary(), dry_run=bool(options.dry_run),
+        tb.recorder.write({"kind": "end", "t": tb.clock.now(), "done": m.done, "phase": m.phase,
+                           **({"reason": "signal", "signal": stop.signame} if stop else {})})
+        res = tb.recorder.finish(dict(m.summary(), done=m.done, dry_run=bool(options.dry_run),
                                       would_send=len(tb.mission.would_send)), plot_map=plot_map)
         print(f"{PROG}: mission {m.phase}, {m.samples_in} samples ({m.samples_accepted} accepted), marks "
               f"{', '.join(e['mark'] for e in res['marks']) or 'none'}; files in {res['out']}", file=sys.stderr)
     s = tb.sounder
     print(f"{PROG}: {tb.readings.count} readings ({tb.readings.detected} with the pilot), {s.bad_samples()} bad "
           f"samples, {s.dropped_periods()} periods without a reading", file=sys.stderr)
+    if stop:
+        print(stopped_line(PROG, stop), file=sys.stderr)
     return 0
 
 

@@ -24,7 +24,14 @@ a mission from its log (the vehicle put back where the log last saw it; preset, 
 taken from the log). ``--fault`` (repeatable; T in seconds after takeoff): ``gps_dropout:120:10``,
 ``link_down:200:5``, ``interference:300:8:30``, ``gap:400:0.2``.
 
-Ctrl-C (SIGINT/SIGTERM) stops cleanly (exit 0) with the files flushed; the log can then be resumed.
+A mission ends when the vehicle has landed (or holds, ``end_action: hold``) with every mark given: a search
+shorter than the last mark (``--duration``) answers the marks still due at once on landing, from what was
+measured (``"early": true`` and a ``reason`` in their estimate records, estimates.json and summary.json), and
+afar_sim exits 0, with the emulator, with an external --autopilot and at the reading level alike.
+
+Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0): the flowgraph stopped and waited for, the vehicle emulator
+and the sounder process ended, the files flushed and closed, the summary printed, and the command that resumes
+the mission; a second signal in the next 2 s is the same request, a later one exits at once (128+N).
 """
 from __future__ import annotations
 
@@ -49,12 +56,12 @@ MISSION_FILES = ("mission.jsonl", "readings.csv", "samples.csv", "estimates.json
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .common import latlon
+    from .common import EXIT_STATUS, latlon
     p = argparse.ArgumentParser(prog=PROG, description="A whole simulated mission on the digital twin: take off, "
                                 "search, estimates at the marks, return. Progress as it goes, a summary at the end.",
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="faults: --fault gps_dropout:T[:S] | link_down:T[:S] | interference:T[:S[:INR_DB]]"
-                                " | gap:T[:S]  (T: seconds after takeoff)")
+                                " | gap:T[:S]  (T: seconds after takeoff)\n\n" + EXIT_STATUS)
     lvl = p.add_mutually_exclusive_group()
     lvl.add_argument("--iq", dest="level", action="store_const", const="iq",
                      help="the IQ-level twin through the real flowgraph (default)")
@@ -171,9 +178,10 @@ class Printer:
                 self.line(f"[{tms}] estimate {msg['lat']:.6f}, {msg['lon']:.6f} sigma "
                           f"{msg.get('sigma_m', math.nan):.1f} m{self._err(msg)}")
             else:
+                early = f"; early: {msg.get('reason', 'the mission is done')}" if msg.get("early") else ""
                 self.line(f"[{tms}] ESTIMATE at the {mark} mark: {msg['lat']:.6f}, {msg['lon']:.6f} sigma "
-                          f"{msg.get('sigma_m', math.nan):.1f} m{self._err(msg)} ({msg.get('samples', '?')} samples)",
-                          always=True)
+                          f"{msg.get('sigma_m', math.nan):.1f} m{self._err(msg)} ({msg.get('samples', '?')} samples"
+                          f"{early})", always=True)
         elif kind == "fault":
             f = msg.get("fault")
             if f == "link_back":
@@ -194,11 +202,13 @@ class Printer:
 
 
 def main(argv=None) -> int:
+    from .common import StopFlag, stopped_line
     args = build_parser().parse_args(argv)
+    stop = StopFlag(prog=PROG).install()  # from here on, SIGINT/SIGTERM/SIGHUP stop cleanly
     try:
-        return _run(args)
-    except KeyboardInterrupt:  # Ctrl-C before the flight started (afterwards it stops the flight cleanly)
-        print(f"{PROG}: interrupted", file=sys.stderr)
+        return _run(args, stop)
+    except KeyboardInterrupt:  # a signal while nothing of GNU Radio runs (the reading level, say)
+        print(stopped_line(PROG, stop), file=sys.stderr)
         return 0
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
@@ -206,6 +216,8 @@ def main(argv=None) -> int:
     except (RuntimeError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        stop.restore()
 
 
 def _settings(args):
@@ -290,7 +302,7 @@ def _first_records(path, n=1):
     return out
 
 
-def _run(args) -> int:
+def _run(args, stop) -> int:
     s, resume, records = _settings(args)
     if args.speedup < 0 or not math.isfinite(args.speedup):
         raise ValueError("--speedup must be >= 0")
@@ -314,8 +326,8 @@ def _run(args) -> int:
         pr.line(f"{PROG}: replacing the earlier mission in {out}", always=True)
     try:
         if s["level"] == "readings":
-            return _run_readings(args, s, rec, pr)
-        return _run_iq(args, s, rec, pr, resume, records)
+            return _run_readings(args, s, rec, pr, stop)
+        return _run_iq(args, s, rec, pr, resume, records, stop)
     finally:
         rec.close()
 
@@ -335,9 +347,9 @@ def _header(pr, s, out, extra=""):
             f"{extra}", always=True)
 
 
-def _run_iq(args, s, rec, pr, resume, records) -> int:
+def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
     import threadpoolctl
-    from .common import StopFlag
+    from .common import stopped_line
     from .iq_mission import IqMission
     from .plots import plot_map
     threadpoolctl.threadpool_limits(1)  # BLAS threads only spin against the flowgraph's own threads here
@@ -376,7 +388,6 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
                 f"{pos.get('lat', math.nan):.6f}, {pos.get('lon', math.nan):.6f}, {pos.get('alt_m', math.nan):.1f} m",
                 always=True)
     mcfg = tb.mission.cfg
-    stop = StopFlag().install()
     tb.begin()
     t_begin = tb.now()
     end_reason = "done"
@@ -411,19 +422,18 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
                 last_prog = time.monotonic()
                 pr.show_progress(_progress(tb, m))
     finally:
-        tb.end()
-        for sig, handler in stop._old.items():
-            import signal
-            signal.signal(sig, handler)
+        tb.end()  # the flowgraph stopped and waited for, the emulator and the sounder process ended
     while not events.empty():
         pr.event(*events.get_nowait())
     st = tb.stats()
     summary = _summary(s, tb.mission, rec, st, end_reason, pr)
     rec.write({"kind": "end", "t": tb.now(), "done": tb.mission.done, "reason": end_reason,
-               "t_mission": tb.mission.t_mission, "wall_s": st["wall_s"]})
+               "t_mission": tb.mission.t_mission, "wall_s": st["wall_s"],
+               **({"signal": stop.signame} if end_reason == "signal" else {})})
     res = rec.finish(summary, plot_map=plot_map)
     _print_summary(pr, res, st)
     if end_reason == "signal":
+        print(stopped_line(PROG, stop), file=sys.stderr)
         pr.line(f"{PROG}: stopped; continue with: afar_sim --resume {rec.log_path}", always=True)
         return 0
     return 0 if tb.mission.done else 1
@@ -461,13 +471,14 @@ def _print_summary(pr, res, st):
     lines.append(f"  {'mark':>6s} {'t_mission':>9s} {'lat':>11s} {'lon':>12s} {'sigma_m':>8s} {'error_m':>8s}")
     for m in res.get("marks", []):
         lines.append(f"  {m['mark']:>6s} {m.get('t_mission', math.nan):9.1f} {m['lat']:11.6f} {m['lon']:12.6f} "
-                     f"{m.get('sigma_m', math.nan):8.1f} {m.get('error_m', math.nan):8.1f}")
+                     f"{m.get('sigma_m', math.nan):8.1f} {m.get('error_m', math.nan):8.1f}"
+                     + ("  early: the mission was done before this mark" if m.get("early") else ""))
     lines.append(f"  files in {res.get('out')}: {', '.join(res.get('files', []))}")
     for ln in lines:
         pr.line(ln, always=True)
 
 
-def _run_readings(args, s, rec, pr) -> int:
+def _run_readings(args, s, rec, pr, stop) -> int:
     from ..core.strategies import filter_preset_for, make_strategy
     from ..sim.runner import run_mission
     from .plots import plot_map
@@ -494,9 +505,22 @@ def _run_readings(args, s, rec, pr) -> int:
         rec.write({"kind": "fault", "t": g["t"], "t_mission": f["t"], "fault": f["kind"], "duration_s": f["duration_s"],
                    **({"inr_db": g["inr_db"]} if "inr_db" in g else {})})
     wall0 = time.monotonic()
-    r = run_mission(strategy, rover=s["rover"], seed=s["seed"], mission_cfg=cfg.get("mission"),
-                    filter_preset=filter_preset_for(s["preset"]), filter_overrides=cfg.get("filter"),
-                    faults=faults, log=rec.log, keep_samples=True)
+    try:
+        with stop.interrupting():  # no GNU Radio and no thread here: a signal ends the computation at once
+            r = run_mission(strategy, rover=s["rover"], seed=s["seed"], mission_cfg=cfg.get("mission"),
+                            filter_preset=filter_preset_for(s["preset"]), filter_overrides=cfg.get("filter"),
+                            faults=faults, log=rec.log, keep_samples=True)
+    except KeyboardInterrupt:
+        from .common import stopped_line
+        wall = time.monotonic() - wall0
+        rec.write({"kind": "end", "t": None, "done": False, "reason": "signal", "signal": stop.signame,
+                   "wall_s": wall})
+        res = rec.finish({"level": "readings", "preset": s["preset"], "seed": s["seed"], "rover": list(s["rover"]),
+                          "end": "signal", "done": False, "stats": {"wall_s": wall}}, plot_map=plot_map)
+        _print_summary(pr, res, {"wall_s": wall})
+        print(stopped_line(PROG, stop), file=sys.stderr)
+        pr.line(f"{PROG}: stopped (a reading-level mission takes seconds: run it again to complete it)", always=True)
+        return 0
     wall = time.monotonic() - wall0
     for smp in r["samples"]:
         rec.on_sample(smp)

@@ -1,10 +1,9 @@
 """Plumbing shared by the sounder apps (afar_tx, afar_record, afar_replay, afar_rx_usrp): a message sink that
 writes/prints readings, a stream sink that writes SigMF with the stream's rx_time tags as captures, and a
-runner that stops a top block cleanly on SIGINT/SIGTERM while printing progress."""
+runner that stops a top block cleanly on SIGINT/SIGTERM/SIGHUP while printing progress."""
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import threading
 import time
@@ -122,10 +121,15 @@ class SigmfFileSink(gr.sync_block):
         return True
 
 
-def run(tb: gr.top_block, *, progress=None, every: float = 1.0, duration: float | None = None) -> bool:
-    """Start ``tb`` and wait until it finishes, ``duration`` seconds pass, or SIGINT/SIGTERM arrives; then stop it
-    cleanly. ``progress()`` is called every ``every`` seconds meanwhile. True if it ran to its end."""
-    stop = StopFlag().install()
+def run(tb: gr.top_block, *, progress=None, every: float = 1.0, duration: float | None = None, stop=None,
+        until=None) -> bool:
+    """Start ``tb`` and wait until it finishes, ``duration`` seconds pass, ``until()`` turns true (checked every
+    ``every`` seconds, after ``progress()``), or a stop signal arrives (``stop``: the app's installed
+    :class:`~afar_blocks.apps.common.StopFlag`; without one, one is installed for the run); then stop it and wait
+    for it. A stop signal before the start does not start it. True if it ran to its own end."""
+    own = stop is None
+    if own:
+        stop = StopFlag().install()
     done = threading.Event()
     finished = {"end": False}
 
@@ -135,22 +139,28 @@ def run(tb: gr.top_block, *, progress=None, every: float = 1.0, duration: float 
         done.set()
 
     deadline = None if duration is None else time.monotonic() + float(duration)
-    tb.start()
-    th = threading.Thread(target=waiter, name="afar-wait", daemon=True)
-    th.start()
-    while not done.is_set():
-        timeout = every
-        if deadline is not None:
-            timeout = max(0.0, min(every, deadline - time.monotonic()))
-        if stop.wait(timeout) or (deadline is not None and time.monotonic() >= deadline):
-            tb.stop()
-            break
-        if progress is not None and not done.is_set():
-            progress()
-    th.join()
-    for sig, handler in stop._old.items():  # give the signals back (tests run many flowgraphs in one process)
-        signal.signal(sig, handler)
-    return finished["end"]
+    try:
+        if stop:
+            return False
+        tb.start()
+        th = threading.Thread(target=waiter, name="afar-wait", daemon=True)
+        th.start()
+        while not done.is_set():
+            timeout = every
+            if deadline is not None:
+                timeout = max(0.0, min(every, deadline - time.monotonic()))
+            if stop.wait(timeout) or (deadline is not None and time.monotonic() >= deadline):
+                break
+            if progress is not None and not done.is_set():
+                progress()
+            if until is not None and until():
+                break
+        tb.stop()
+        th.join()
+        return finished["end"]
+    finally:
+        if own:  # give the signals back (tests run many flowgraphs in one process)
+            stop.restore()
 
 
 class Progress:

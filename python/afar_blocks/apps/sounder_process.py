@@ -165,7 +165,9 @@ def main(argv=None) -> int:
             shutil.rmtree(sock_dir, ignore_errors=True)
         os._exit(0)
     signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the parent, which ends this process
+    # Ctrl-C and a hang-up reach the whole process group: the parent stops cleanly and then ends this process
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
     tb.start()
     print("ready", flush=True)
     while os.getppid() == parent:  # and should the death signal not come, the parent's disappearance

@@ -9,6 +9,9 @@ noise set by ``--snr-db`` as Ec/N0, or ``--noise-voltage``; carrier offset; samp
 an exact fractional code-phase delay, into a SigMF recording whose capture carries ``--start-time`` (default:
 now) as its core:datetime. ``--delay-samples D`` makes D the code phase at the start of the recording (where the
 period's first sample sits), the channel model's own 3-sample advance compensated.
+
+Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0): the flowgraph stopped and waited for; with ``--sigmf`` the
+recording flushed and its metadata written, complete up to that point.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import time
 import numpy as np
 
 from ..core.recording import parse_datetime
-from .common import add_usrp_args
+from .common import EXIT_STATUS, StopFlag, add_usrp_args, stopped_line
 from ..core.waveform import PilotSpec
 
 PROG = "afar_tx"
@@ -70,7 +73,7 @@ def _start_time(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Transmit the AFAR PN pilot with a USRP, or write it "
                                 "through a channel model to a SigMF recording (--sigmf).",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=EXIT_STATUS)
     add_usrp_args(p, transmit=True)
     p.add_argument("--duration", type=float, default=None,
                    help="seconds to transmit (default: until Ctrl-C; 10 s for --sigmf)")
@@ -150,12 +153,13 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
-    if args.sigmf:
-        return to_sigmf(args, spec)
-    return to_usrp(args, spec)
+    with StopFlag(prog=PROG) as stop:
+        if args.sigmf:
+            return to_sigmf(args, spec, stop)
+        return to_usrp(args, spec, stop)
 
 
-def to_sigmf(args, spec: PilotSpec) -> int:
+def to_sigmf(args, spec: PilotSpec, stop=None) -> int:
     from gnuradio import blocks, gr
 
     from .. import pn_source
@@ -183,14 +187,16 @@ def to_sigmf(args, spec: PilotSpec) -> int:
     src = pn_source(degree=spec.degree, mask=spec.mask, seed=spec.seed, samples_per_chip=spec.samples_per_chip,
                     samp_rate=spec.samp_rate, rolloff=spec.rolloff, ntaps=spec.ntaps, amplitude=spec.amplitude)
     tb.connect(src, *chain, blocks.head(gr.sizeof_gr_complex, n), sink)
-    run(tb)
+    run(tb, stop=stop)
     sink.close()
     print(f"{PROG}: wrote {sink.writer.num_samples} samples ({sink.writer.num_samples / spec.samp_rate:.2f} s) to "
           f"{sink.writer.meta_path}; truth: " + ", ".join(f"{k}={v:g}" for k, v in truth.items()), file=sys.stderr)
+    if stop:
+        print(stopped_line(PROG, stop), file=sys.stderr)
     return 0
 
 
-def to_usrp(args, spec: PilotSpec) -> int:
+def to_usrp(args, spec: PilotSpec, stop=None) -> int:
     from gnuradio import gr, uhd
 
     from .. import pn_source
@@ -216,8 +222,8 @@ def to_usrp(args, spec: PilotSpec) -> int:
     tb.connect(src, sink)
     print(f"{PROG}: transmitting the pilot at {args.freq / 1e9:.6f} GHz, {spec.samp_rate:g} S/s, gain {args.gain:g} "
           f"dB{'' if args.duration is None else f' for {args.duration:g} s'}; Ctrl-C stops", file=sys.stderr)
-    run(tb, duration=args.duration)
-    print(f"{PROG}: stopped", file=sys.stderr)
+    run(tb, duration=args.duration, stop=stop)
+    print(stopped_line(PROG, stop) if stop else f"{PROG}: stopped", file=sys.stderr)
     return 0
 
 

@@ -6,19 +6,19 @@ station written for ArduPilot's SITL.
 ``--listen`` takes ``tcp:HOST:PORT`` (served, as SITL serves 5760; port 0 picks a free port, printed),
 ``udpin:HOST:PORT`` (bind; answer whoever speaks: connect with ``udpout:HOST:PORT``) or ``udpout:HOST:PORT``
 (send to a ground station listening with ``udpin:HOST:PORT``, like SITL's ``--out``). ``--speedup K`` runs the
-vehicle's clock K times faster than real time. SIGINT/SIGTERM stop it cleanly (exit 0) after a summary line.
+vehicle's clock K times faster than real time. SIGINT, SIGTERM and SIGHUP stop it cleanly (exit 0): its
+threads stopped, the sockets and the --truth log closed, and a summary line.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 import time
 
 from ..core.clock import ScaledClock
 from ..sim.vehicle import DEFAULT_HOME, PARAMS, VehicleSim
+from .common import EXIT_STATUS, StopFlag, stopped_line
 
 
 def _home(s: str):
@@ -49,7 +49,7 @@ def _param(s: str):
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="afar_vehicle_sim", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_STATUS)
     ap.add_argument("--listen", default="tcp:127.0.0.1:5760",
                     help="where to serve MAVLink: tcp:HOST:PORT, udpin:HOST:PORT or udpout:HOST:PORT "
                          "(default %(default)s, as ArduPilot's SITL)")
@@ -85,6 +85,11 @@ def main(argv=None) -> int:
         over["gps_noise_m"] = args.gps_noise
     if args.default_rate is not None:
         over["default_stream_hz"] = args.default_rate
+    with StopFlag(prog="afar_vehicle_sim") as stop:
+        return _serve(args, over, stop)
+
+
+def _serve(args, over, stop) -> int:
     clock = ScaledClock(args.speedup)
     try:
         sim = VehicleSim(args.listen, clock=clock, home=args.home, seed=args.seed, sysid=args.sysid,
@@ -94,26 +99,19 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"afar_vehicle_sim: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
-
-    def _stop(signum, frame):
-        done.set()
-
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGTERM, _stop)
     h = args.home
     print(f"afar_vehicle_sim: serving MAVLink on {sim.address} (home {h[0]:.7f},{h[1]:.7f},{h[2]:g},{h[3]:g}; "
           f"speedup {args.speedup:g}; sysid {args.sysid})", flush=True)
     t_wall = time.monotonic()
     next_report = t_wall + args.report_every if args.report_every > 0 else None
-    while not done.is_set():
+    while not stop:
         wait = 0.1
         if args.duration > 0:
             left = args.duration - sim.t_boot
             if left <= 0:
                 break
             wait = min(wait, max(0.0005, left / args.speedup))
-        done.wait(wait)
+        stop.wait(wait)
         if next_report is not None and time.monotonic() >= next_report:
             next_report += args.report_every
             s = sim.state()
@@ -129,6 +127,8 @@ def main(argv=None) -> int:
                "tx_messages": st.get("tx_messages", 0), "rx_messages": st.get("rx_messages", 0),
                "rx_bad": st.get("rx_bad", 0), "connections": st.get("connections", 0)}
     print("afar_vehicle_sim: stopped " + json.dumps(summary), flush=True)
+    if stop:
+        print(stopped_line("afar_vehicle_sim", stop), file=sys.stderr)
     return 0
 
 
