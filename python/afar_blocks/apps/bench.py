@@ -28,6 +28,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -192,6 +193,9 @@ def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
     return rows
 
 
+_CHILDREN = set()  # afar_sim processes of --iq-subset running now
+
+
 def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
     """The same mission (seed: rover, channel, vehicle) flown by ``afar_sim --iq``: the IQ-level twin through
     the real flowgraph (pn_sounder, sample_filter, mission_control, mavlink_bridge over loopback TCP)."""
@@ -202,7 +206,16 @@ def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
         cmd = [sys.executable, str(repo_dir() / "apps" / "afar_sim"), "--iq", "--preset", strategy, "--seed",
                str(seed), "--marks", ",".join(f"{m:g}" for m in marks), "--zmq", "none", "-q", "-o", tmp]
         t0 = time.perf_counter()
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+            _CHILDREN.add(proc)  # a stopped bench stops it too (afar_sim stops cleanly on SIGTERM)
+            try:
+                out, err = proc.communicate(timeout=3600)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
+            finally:
+                _CHILDREN.discard(proc)
+        r = subprocess.CompletedProcess(cmd, proc.returncode, out, err)
         wall = time.perf_counter() - t0
         est = Path(tmp) / "estimates.json"
         if r.returncode != 0 or not est.is_file():
@@ -416,28 +429,51 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "closed-loop" and args.missions < 1:
         ap.error("--missions must be at least 1")
-    stop = StopFlag(prog="afar_bench").install()
-    try:
-        # no flowgraph in this process: a signal interrupts the run at once (joblib then ends its workers)
-        with stop.interrupting():
-            if args.cmd == "offline":
-                if args.dir is None:
-                    args.dir = testbed_dir()
-                return run_offline(args)
-            return run_closed_loop(args)
-    except KeyboardInterrupt:
+    if args.cmd == "offline" and args.dir is None:
+        args.dir = testbed_dir()
+    work = run_offline if args.cmd == "offline" else run_closed_loop
+    box = {}
+
+    def _work():
+        try:
+            box["rc"] = work(args)
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+            box["exc"] = exc
+
+    # The run in a thread of its own, the main thread waiting for it or a stop signal: a signal is never raised
+    # into joblib's (or the fork's) code. On a stop the workers are ended, and what was computed is dropped.
+    with StopFlag(prog="afar_bench") as stop:
+        th = threading.Thread(target=_work, name="afar-bench-run")
+        th.start()
+        while th.is_alive():
+            if stop.wait(0.2):
+                _end_workers()
+                break
+        th.join()
+    if stop:
         print(f"{stopped_line('afar_bench', stop)}: no results written", file=sys.stderr)
         return 0
-    except Exception as exc:
-        if stop:  # a worker the same signal reached (its process group) fails the run: still a stop
-            print(f"{stopped_line('afar_bench', stop)}: no results written ({type(exc).__name__})", file=sys.stderr)
-            return 0
-        if isinstance(exc, (ValueError, FileNotFoundError)):
-            print(f"afar_bench: {exc}", file=sys.stderr)
-            return 2
-        raise
-    finally:
-        stop.restore()
+    exc = box.get("exc")
+    if isinstance(exc, (ValueError, FileNotFoundError)):
+        print(f"afar_bench: {exc}", file=sys.stderr)
+        return 2
+    if exc is not None:
+        raise exc
+    return box["rc"]
+
+
+def _end_workers():
+    """End joblib's worker processes and the afar_sim runs of --iq-subset (a stopped run)."""
+    import logging
+
+    from joblib.externals.loky import reusable_executor
+    # the futures still queued fail on purpose now: loky's "exception calling callback" tracebacks say nothing
+    logging.getLogger("concurrent.futures").disabled = True
+    ex = getattr(reusable_executor, "_executor", None)
+    if ex is not None:
+        ex.shutdown(wait=False, kill_workers=True)
+    for proc in list(_CHILDREN):
+        proc.terminate()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,257 @@
+"""Every app stops as cleanly on SIGTERM and SIGHUP as on Ctrl-C (issue 11, item 2).
+
+Each app runs as a real process of its own (loopback sockets only), in a session of its own, and once it is at
+work gets the signal the way ``timeout`` gives it: to the process, then to its whole process group (a
+terminal's Ctrl-C and hang-up, and systemd, reach the group too: child processes such as afar_sim's sounder
+and afar_bench's workers get it as well, and the app gets it twice). Then, for SIGINT, SIGTERM and SIGHUP alike:
+exit status 0 (the documented clean stop), no "terminate" (a C++ std::terminate from a GNU Radio thread) and
+no Traceback on stderr, the app saying it was stopped by that signal, nothing of its process group left
+running, and its output files complete and parseable: JSON lines valid to the last line, CSVs whole, SigMF
+metadata valid for the sigmf package, a PNG; afar_sim gives the command that resumes its mission.
+
+afar_rx_usrp and afar_record need a B210: here a recording played in real time through a file source stands in
+for it (the make_source() hook tests/test_sim_rx_usrp.py uses), run by this file as a script in a process of
+its own (see the bottom), which is otherwise the app's own main(). Everything after the source is the app's.
+"""
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from test_sim_rx_usrp import _file_rx, recording  # noqa: F401 - the B210's stand-in and its recording
+
+REPO = Path(__file__).resolve().parents[1]
+SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+READY_TIMEOUT_S = 120.0   # app start (GNU Radio import, the twin's first chunks) on a loaded 2-core machine
+STOP_TIMEOUT_S = 60.0     # a clean stop takes a second or two; a hung one never ends
+
+
+def _lines(path, n):
+    try:
+        return Path(path).read_text().count("\n") >= n
+    except OSError:
+        return False
+
+
+def _size(path, n):
+    try:
+        return Path(path).stat().st_size >= n
+    except OSError:
+        return False
+
+
+def _valid_jsonl(path):
+    from afar_blocks.core.jsonlog import read_jsonl
+    text = Path(path).read_text()
+    assert text.endswith("\n"), f"{path}: last line cut"
+    return read_jsonl(path, strict=True)  # every line, the last included, a whole JSON record
+
+
+def _valid_csv(path, min_rows=1):
+    from afar_blocks.core.readings import read_readings_csv
+    text = Path(path).read_text()
+    assert text.endswith("\n"), f"{path}: last row cut"
+    r = read_readings_csv(path)
+    assert len(r["t"]) >= min_rows
+    return r
+
+
+def _valid_sigmf(base):
+    import sigmf.sigmffile
+
+    from afar_blocks.core import recording as rec_mod
+    sf = sigmf.sigmffile.fromfile(str(base) + ".sigmf-meta")
+    sf.validate()
+    rec = rec_mod.open_sigmf(base, verify_checksum=True)  # the checksum covers every sample written
+    assert rec.num_samples > 0
+    return rec
+
+
+# -- the apps: how to start each, when it is at work, and what it must leave -------------------------------------
+def _sim_iq(d, ctx):
+    return ([ctx["py"], str(REPO / "apps" / "afar_sim"), "--iq", "--out", str(d / "out"), "--zmq", "none", "-q"],
+            lambda: _lines(d / "out" / "readings.csv", 4))
+
+
+def _check_sim(d, out, err, sig, level):
+    o = d / "out"
+    recs = _valid_jsonl(o / "mission.jsonl")
+    assert recs[0]["kind"] == "run" and recs[0]["level"] == level
+    end = recs[-1]
+    assert end["kind"] == "end" and end["reason"] == "signal" and end["signal"] == sig.name and not end["done"]
+    s = json.loads((o / "summary.json").read_text())
+    assert s["end"] == "signal" and not s["done"]
+    json.loads((o / "estimates.json").read_text())
+    json.loads((o / "path.geojson").read_text())
+    if level == "iq":
+        _valid_csv(o / "readings.csv", 3)
+        assert f"continue with: afar_sim --resume {o / 'mission.jsonl'}" in out
+
+
+def _sim_readings(d, ctx):
+    return ([ctx["py"], str(REPO / "apps" / "afar_sim"), "--readings", "--out", str(d / "out"), "-q"],
+            lambda: _lines(d / "out" / "mission.jsonl", 20))
+
+
+def _rx_usrp(d, ctx):
+    return ([ctx["py"], __file__, "rx_usrp", str(ctx["recording"]), "--out", str(d / "flight"), "--zmq", "none",
+             "-q", "--csv", str(d / "live.csv")],
+            lambda: _lines(d / "flight" / "readings.csv", 4))
+
+
+def _check_rx_usrp(d, out, err, sig):
+    recs = _valid_jsonl(d / "flight" / "mission.jsonl")
+    assert recs[0]["kind"] == "run" and recs[-1]["kind"] == "end" and recs[-1]["signal"] == sig.name
+    assert any(r["kind"] == "position" for r in recs)  # the mission ran on the emulator's telemetry
+    _valid_csv(d / "flight" / "readings.csv", 3)
+    _valid_csv(d / "live.csv", 3)
+    assert json.loads((d / "flight" / "summary.json").read_text())["done"] is False
+
+
+def _record(d, ctx):
+    return ([ctx["py"], __file__, "record", str(ctx["recording"]), "-o", str(d / "rec"), "--datatype", "cf32_le"],
+            lambda: _size(d / "rec.sigmf-data", 400_000))
+
+
+def _replay(d, ctx):
+    return ([ctx["py"], str(REPO / "apps" / "afar_replay"), str(ctx["recording"]), "--samp-rate", "2e6", "--repeat",
+             "-q", "-o", str(d / "r.csv")],
+            lambda: _lines(d / "r.csv", 4))
+
+
+def _tx(d, ctx):
+    # an hour of the pilot to SigMF (250 kS/s, 2 samples per chip: a small file), stopped once it has begun
+    return ([ctx["py"], str(REPO / "apps" / "afar_tx"), "--sigmf", str(d / "pilot"), "--duration", "3600",
+             "--samp-rate", "250e3", "--samples-per-chip", "2", "--datatype", "ci16_le", "--snr-db", "10"],
+            lambda: _size(d / "pilot.sigmf-data", 100_000))
+
+
+def _vehicle_sim(d, ctx):
+    return ([ctx["py"], str(REPO / "apps" / "afar_vehicle_sim"), "--listen", "tcp:127.0.0.1:0", "--speedup", "5",
+             "--truth", str(d / "truth.jsonl")],
+            lambda: _lines(d / "truth.jsonl", 5))
+
+
+def _check_vehicle_sim(d, out, err, sig):
+    assert len(_valid_jsonl(d / "truth.jsonl")) >= 5
+    m = re.search(r"afar_vehicle_sim: stopped (\{.*\})", out)
+    assert m and json.loads(m.group(1))["sim_s"] > 0
+
+
+def _monitor(d, ctx):
+    # nothing publishes at this (unused) port: the monitor subscribes, waits, draws its empty map
+    return ([ctx["py"], str(REPO / "apps" / "afar_monitor"), "--connect", "tcp://127.0.0.1:1", "--png",
+             str(d / "live.png"), "--every", "0.5"],
+            lambda: _size(d / "live.png", 1000))
+
+
+def _bench(d, ctx):
+    return ([ctx["py"], str(REPO / "apps" / "afar_bench"), "closed-loop", "--missions", "6", "--jobs", "2",
+             "--strategies", "default", "-o", str(d / "bench.json")],
+            lambda: "Using backend" in _read(d / "stderr"))
+
+
+def _check_bench(d, out, err, sig):
+    assert "no results written" in err
+    assert not (d / "bench.json").exists() and not (d / "bench.json.part").exists()
+
+
+def _read(path):
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
+
+
+APPS = {
+    "afar_sim --iq": (_sim_iq, lambda d, o, e, s: _check_sim(d, o, e, s, "iq")),
+    "afar_sim --readings": (_sim_readings, lambda d, o, e, s: _check_sim(d, o, e, s, "readings")),
+    "afar_rx_usrp": (_rx_usrp, _check_rx_usrp),
+    "afar_record": (_record, lambda d, o, e, s: _valid_sigmf(d / "rec")),
+    "afar_replay": (_replay, lambda d, o, e, s: _valid_csv(d / "r.csv", 3) and None),
+    "afar_tx": (_tx, lambda d, o, e, s: _valid_sigmf(d / "pilot")),
+    "afar_vehicle_sim": (_vehicle_sim, _check_vehicle_sim),
+    "afar_monitor": (_monitor, lambda d, o, e, s: (d / "live.png").read_bytes().startswith(b"\x89PNG")),
+    "afar_bench": (_bench, _check_bench),
+}
+
+
+def _group_alive(pgid) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("sig", SIGNALS, ids=lambda s: s.name)
+@pytest.mark.parametrize("app", list(APPS))
+def test_app_stops_cleanly_on_signal(app, sig, tmp_path, recording, venv_python):  # noqa: F811 - the fixture
+    start, check = APPS[app]
+    cmd, ready = start(tmp_path, {"py": venv_python, "recording": recording})
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(tmp_path / "stdout", "w") as fo, open(tmp_path / "stderr", "w") as fe:
+        proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL, cwd=str(REPO), env=env,
+                                start_new_session=True)
+    try:
+        t_end = time.monotonic() + READY_TIMEOUT_S
+        while not ready():
+            assert proc.poll() is None, f"{app} ended before it was at work: {_read(tmp_path / 'stderr')[-3000:]}"
+            assert time.monotonic() < t_end, f"{app} not at work in {READY_TIMEOUT_S:g} s"
+            time.sleep(0.1)
+        os.kill(proc.pid, sig)       # as timeout(1) does: the process ...
+        os.killpg(proc.pid, sig)     # ... and its process group
+        rc = proc.wait(STOP_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+    out, err = _read(tmp_path / "stdout"), _read(tmp_path / "stderr")
+    assert rc == 0, f"{app} exit status {rc} on {sig.name}: {err[-3000:]}"
+    assert "terminate" not in err and "Traceback" not in err, err[-3000:]
+    assert f"stopped by {sig.name}" in err, err[-2000:]
+    t_end = time.monotonic() + 15.0  # its children (sounder process, bench workers) end with it
+    while _group_alive(proc.pid) and time.monotonic() < t_end:
+        time.sleep(0.1)
+    assert not _group_alive(proc.pid), f"{app}: processes of its group still running after it exited"
+    check(tmp_path, out, err, sig)
+
+
+# -- the B210's stand-in, as a process of its own -----------------------------------------------------------------
+def _stand_in_main(kind, path, argv) -> int:
+    """``rx_usrp RECORDING ARGS``: afar_rx_usrp's main() with --autopilot to a vehicle emulator in this process;
+    ``record RECORDING ARGS``: afar_record's main(). Their B210 is the recording played at 2 MS/s in real time."""
+    if kind == "rx_usrp":
+        from afar_blocks.apps import rx_usrp
+        from afar_blocks.core.clock import WallClock
+        from afar_blocks.sim.vehicle import VehicleSim
+        veh = VehicleSim("tcp:127.0.0.1:0", clock=WallClock(), seed=1).start()
+        try:
+            return rx_usrp.main(["--autopilot", veh.address, *argv], flowgraph=_file_rx(path))
+        finally:
+            veh.stop()
+    if kind == "record":
+        from gnuradio import blocks, gr
+
+        from afar_blocks.apps import record
+
+        class FileRecorder(record.Recorder):
+            """The B210 swapped for a recording played in real time (cf32, as with --datatype cf32_le)."""
+
+            def make_source(self):
+                self._file = blocks.file_source(gr.sizeof_gr_complex, str(path), True)
+                self._throttle = blocks.throttle(gr.sizeof_gr_complex, self.options.samp_rate)
+                self.connect(self._file, self._throttle)
+                return self._throttle
+        return record.main(argv, flowgraph=FileRecorder)
+    raise SystemExit(f"unknown stand-in {kind!r}")
+
+
+if __name__ == "__main__":
+    sys.exit(_stand_in_main(sys.argv[1], sys.argv[2], sys.argv[3:]))
