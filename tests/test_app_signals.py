@@ -102,7 +102,8 @@ def _sim_readings(d, ctx):
 def _rx_usrp(d, ctx):
     return ([ctx["py"], __file__, "rx_usrp", str(ctx["recording"]), "--out", str(d / "flight"), "--zmq", "none",
              "-q", "--csv", str(d / "live.csv")],
-            lambda: _lines(d / "flight" / "readings.csv", 4))
+            lambda: _lines(d / "flight" / "readings.csv", 4)
+            and '"kind":"position"' in _read(d / "flight" / "mission.jsonl"))
 
 
 def _check_rx_usrp(d, out, err, sig):
@@ -206,6 +207,7 @@ def test_app_stops_cleanly_on_signal(app, sig, tmp_path, recording, venv_python)
             assert time.monotonic() < t_end, f"{app} not at work in {READY_TIMEOUT_S:g} s"
             time.sleep(0.1)
         os.kill(proc.pid, sig)       # as timeout(1) does: the process ...
+        time.sleep(0.2)              # (its handler has run by then: two signals, not one coalesced)
         os.killpg(proc.pid, sig)     # ... and its process group
         rc = proc.wait(STOP_TIMEOUT_S)
     finally:
@@ -215,12 +217,12 @@ def test_app_stops_cleanly_on_signal(app, sig, tmp_path, recording, venv_python)
     out, err = _read(tmp_path / "stdout"), _read(tmp_path / "stderr")
     assert rc == 0, f"{app} exit status {rc} on {sig.name}: {err[-3000:]}"
     assert "terminate" not in err and "Traceback" not in err, err[-3000:]
-    assert f"stopped by {sig.name}" in err, err[-2000:]
+    check(tmp_path, out, err, sig)
     t_end = time.monotonic() + 15.0  # its children (sounder process, bench workers) end with it
     while _group_alive(proc.pid) and time.monotonic() < t_end:
         time.sleep(0.1)
     assert not _group_alive(proc.pid), f"{app}: processes of its group still running after it exited"
-    check(tmp_path, out, err, sig)
+    assert f"stopped by {sig.name}" in err, err[-2000:]
 
 
 # -- the B210's stand-in, as a process of its own -----------------------------------------------------------------

@@ -31,7 +31,8 @@ class StopFlag:
 
     Inside ``with stop.interrupting():`` (work with no flowgraph and no thread of ours, such as the reading-level
     mission) the first signal raises KeyboardInterrupt instead, so that a long computation ends at once.
-    ``install()`` takes the three signals; ``restore()`` (or leaving ``with StopFlag() as stop:``) gives them back."""
+    ``install()`` takes the three signals; ``restore()`` (or leaving ``with StopFlag() as stop:``) gives them back
+    (unless one came: then they are ignored while the process ends, see :meth:`restore`)."""
 
     def __init__(self, grace_s: float = 2.0, prog: str = ""):
         self.event = threading.Event()
@@ -49,8 +50,15 @@ class StopFlag:
         return self
 
     def restore(self) -> None:
+        """Give the signals back to their earlier handlers; but not once one has come: the app has stopped and
+        is ending, and the same signal delivered again (to its group, a moment later) must not kill it in its
+        last moments. Python puts the default action back for every handler of its own as it finalizes (GNU
+        Radio's teardown can take a second), so the stop signals are then ignored instead, to the end."""
         for sig, handler in self._old.items():
-            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+            if self.event.is_set():
+                signal.signal(sig, signal.SIG_IGN)
+            else:
+                signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
         self._old = {}
 
     def __enter__(self):
