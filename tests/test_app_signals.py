@@ -225,6 +225,31 @@ def test_app_stops_cleanly_on_signal(app, sig, tmp_path, recording, venv_python)
     assert f"stopped by {sig.name}" in err, err[-2000:]
 
 
+STUCK_STOP = """
+import os, signal, sys, time
+from afar_blocks.apps.common import StopFlag
+stop = StopFlag(prog="stuck").install()
+os.kill(os.getpid(), signal.SIGTERM)
+time.sleep(0.3)
+os.kill(os.getpid(), signal.SIGTERM)   # the same request again (a group delivery): ignored
+time.sleep(0.3)
+print("still stopping", bool(stop), flush=True)
+time.sleep(float(sys.argv[1]))           # a stop that hangs ...
+os.kill(os.getpid(), signal.SIGINT)     # ... and the user asks again, later than the grace
+time.sleep(5)
+print("not reached", flush=True)
+"""
+
+
+def test_a_later_signal_while_stopping_exits_at_once(venv_python):
+    """The first signal asks for a clean stop and its repeat within 2 s is the same request; one that comes
+    later, while the app is still stopping (hung), ends it at once with 128+N and says so."""
+    r = subprocess.run([venv_python, "-c", STUCK_STOP, "2.0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 128 + signal.SIGINT, r.stderr
+    assert "still stopping True" in r.stdout and "not reached" not in r.stdout
+    assert "stuck: SIGINT again while stopping: exiting now" in r.stderr and "Traceback" not in r.stderr
+
+
 # -- the B210's stand-in, as a process of its own -----------------------------------------------------------------
 def _stand_in_main(kind, path, argv) -> int:
     """``rx_usrp RECORDING ARGS``: afar_rx_usrp's main() with --autopilot to a vehicle emulator in this process;
