@@ -7,16 +7,17 @@ import contextlib
 import os
 import signal
 import sys
+import textwrap
 import threading
 import time
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
-EXIT_STATUS = ("exit status: 0 when the work is done, and after a clean stop on SIGINT (Ctrl-C), SIGTERM or SIGHUP "
+EXIT_STATUS = textwrap.fill("exit status: 0 when the work is done, and after a clean stop on SIGINT (Ctrl-C), SIGTERM or SIGHUP "
                "(what is running is stopped and waited for, files flushed and closed); 1 an error at run time (or "
                "a mission that could not be completed); 2 a bad command line or input; 128+N when signal N comes "
-               "again more than 2 s after the first, while stopping (exit at once, files as last flushed).")
+               "again more than 2 s after the first, while stopping (exit at once, files as last flushed).", 79)
 
 
 class StopFlag:
