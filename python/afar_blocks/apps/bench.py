@@ -17,7 +17,9 @@ the mark). Missions run in parallel over the machine's cores with joblib; ``--ba
 first K missions of the default strategy on the IQ-level twin (pn_sounder in a real flowgraph) to show the
 reading-level results hold.
 
-Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables.
+Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables, once the whole
+run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
+(exit 0): the worker processes ended, no result file written (nothing half-written either).
 """
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -190,6 +193,9 @@ def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
     return rows
 
 
+_CHILDREN = set()  # afar_sim processes of --iq-subset running now
+
+
 def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
     """The same mission (seed: rover, channel, vehicle) flown by ``afar_sim --iq``: the IQ-level twin through
     the real flowgraph (pn_sounder, sample_filter, mission_control, mavlink_bridge over loopback TCP)."""
@@ -200,7 +206,16 @@ def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
         cmd = [sys.executable, str(repo_dir() / "apps" / "afar_sim"), "--iq", "--preset", strategy, "--seed",
                str(seed), "--marks", ",".join(f"{m:g}" for m in marks), "--zmq", "none", "-q", "-o", tmp]
         t0 = time.perf_counter()
-        r = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+        with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+            _CHILDREN.add(proc)  # a stopped bench stops it too (afar_sim stops cleanly on SIGTERM)
+            try:
+                out, err = proc.communicate(timeout=3600)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
+            finally:
+                _CHILDREN.discard(proc)
+        r = subprocess.CompletedProcess(cmd, proc.returncode, out, err)
         wall = time.perf_counter() - t0
         est = Path(tmp) / "estimates.json"
         if r.returncode != 0 or not est.is_file():
@@ -380,12 +395,15 @@ def _write_json(path, obj):
         return
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(_jsonable(obj), indent=1, allow_nan=False))
+    tmp = p.with_name(p.name + ".part")  # whole or not at all: a stop mid-write leaves no half file
+    tmp.write_text(json.dumps(_jsonable(obj), indent=1, allow_nan=False))
+    os.replace(tmp, p)
 
 
 def main(argv=None) -> int:
     from ..core.paths import testbed_dir
-    ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0])
+    from .common import EXIT_STATUS, StopFlag, stopped_line
+    ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0], epilog=EXIT_STATUS)
     sub = ap.add_subparsers(dest="cmd", required=True)
     o = sub.add_parser("offline", help="every flight record of a folder through max, mle, paper and default")
     o.add_argument("dir", nargs="?", default=None, help="folder of flight records (default: the shared testbed)")
@@ -409,20 +427,53 @@ def main(argv=None) -> int:
     c.add_argument("--iq-subset", type=int, default=0, help="re-fly this many missions on the IQ-level twin")
     c.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
-    try:
-        if args.cmd == "offline":
-            if args.dir is None:
-                args.dir = testbed_dir()
-            return run_offline(args)
-        if args.missions < 1:
-            ap.error("--missions must be at least 1")
-        return run_closed_loop(args)
-    except KeyboardInterrupt:
-        print("afar_bench: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, FileNotFoundError) as exc:
+    if args.cmd == "closed-loop" and args.missions < 1:
+        ap.error("--missions must be at least 1")
+    if args.cmd == "offline" and args.dir is None:
+        args.dir = testbed_dir()
+    work = run_offline if args.cmd == "offline" else run_closed_loop
+    box = {}
+
+    def _work():
+        try:
+            box["rc"] = work(args)
+        except BaseException as exc:  # noqa: BLE001 - handed to the main thread
+            box["exc"] = exc
+
+    # The run in a thread of its own, the main thread waiting for it or a stop signal: a signal is never raised
+    # into joblib's (or the fork's) code. On a stop the workers are ended, and what was computed is dropped.
+    with StopFlag(prog="afar_bench") as stop:
+        th = threading.Thread(target=_work, name="afar-bench-run")
+        th.start()
+        while th.is_alive():
+            if stop.wait(0.2):
+                _end_workers()
+                break
+        th.join()
+    if stop:
+        print(f"{stopped_line('afar_bench', stop)}: no results written", file=sys.stderr)
+        return 0
+    exc = box.get("exc")
+    if isinstance(exc, (ValueError, FileNotFoundError)):
         print(f"afar_bench: {exc}", file=sys.stderr)
         return 2
+    if exc is not None:
+        raise exc
+    return box["rc"]
+
+
+def _end_workers():
+    """End joblib's worker processes and the afar_sim runs of --iq-subset (a stopped run)."""
+    import logging
+
+    from joblib.externals.loky import reusable_executor
+    # the futures still queued fail on purpose now: loky's "exception calling callback" tracebacks say nothing
+    logging.getLogger("concurrent.futures").disabled = True
+    ex = getattr(reusable_executor, "_executor", None)
+    if ex is not None:
+        ex.shutdown(wait=False, kill_workers=True)
+    for proc in list(_CHILDREN):
+        proc.terminate()
 
 
 if __name__ == "__main__":

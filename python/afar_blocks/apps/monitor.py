@@ -13,6 +13,8 @@ its sigma_m circle and the estimates given at the marks, the drone now (position
 and its next target, the truth when the publisher is a simulation; beside it a panel with the mission time,
 phase, the drone's position, altitude, heading and speed, the MAVLink link, GPS and pilot status and the marks.
 Both levels of afar_sim (``--iq`` and ``--readings``) and afar_rx_usrp publish the same topics.
+
+Ctrl-C, SIGTERM and SIGHUP stop it cleanly (exit 0): the last snapshot written (--png), the socket closed.
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import time
 from ..core.field import AFAR_FIELD
 from ..core.geodesy import distance_m
 from ..core.publisher import JsonSubscriber
-from .common import StopFlag
+from .common import EXIT_STATUS, StopFlag, stopped_line
 
 PATH_MAX = 50000  # telemetry points kept for the path (10 Hz: over an hour)
 
@@ -407,7 +409,8 @@ def _replay(args) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="afar_monitor", description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog=__doc__.split("\n\n", 1)[1] + "\n" + EXIT_STATUS)
     ap.add_argument("--connect", default="tcp://127.0.0.1:5556", help="the publisher's endpoint")
     ap.add_argument("--topics", default="", help="comma-separated topics (default: all)")
     ap.add_argument("--print", dest="print_only", action="store_true", help="print messages, draw nothing")
@@ -422,23 +425,27 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.replay:
         return _replay(args)
+    if not args.print_only and not args.png and not args.record and not os.environ.get("DISPLAY"):
+        print("afar_monitor: no display; use --print, --png FILE or --record FILE", file=sys.stderr)
+        return 2
+    with StopFlag(prog="afar_monitor") as stop:
+        rc = _watch(args, stop)
+        if stop:
+            print(stopped_line("afar_monitor", stop), file=sys.stderr)
+        return rc
 
-    stop = StopFlag().install()
+
+def _watch(args, stop) -> int:
     topics = [t for t in args.topics.split(",") if t] or [""]
     rec = None
     if args.record:
         from ..core.jsonlog import JsonLinesWriter
         rec = JsonLinesWriter(args.record)
-    sub = JsonSubscriber(args.connect, topics)
     st = MonitorState()
     view = None
     if not args.print_only and not (args.record and not args.png and not os.environ.get("DISPLAY")):
-        interactive = not args.png
-        if interactive and not os.environ.get("DISPLAY"):
-            print("afar_monitor: no display; use --print, --png FILE or --record FILE", file=sys.stderr)
-            sub.close()
-            return 2
-        view = LiveView(interactive=interactive)
+        view = LiveView(interactive=not args.png)
+    sub = JsonSubscriber(args.connect, topics)
     t0 = time.monotonic()
     last_draw = 0.0
     n = 0
@@ -469,8 +476,6 @@ def main(argv=None) -> int:
                     view.plt.pause(0.01)
             if args.count and n >= args.count:
                 break
-    except KeyboardInterrupt:
-        pass
     finally:
         if view is not None and args.png:
             view.save(st, args.png)
