@@ -21,6 +21,7 @@ _BLOCKS = {
     "twin_source": "twin_source",
     "zmq_publisher": "zmq_publisher",
     "mission_control": "mission_control",
+    "realtime_source": "realtime_source",
 }
 
 

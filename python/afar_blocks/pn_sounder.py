@@ -8,8 +8,10 @@ Time stamps: ``t`` is the time of the middle of the window the reading came from
 ``rx_time`` tag (a tuple (uint64 seconds, double fraction), as gr-uhd and afar_blocks.sigmf_source emit it) plus
 the samples since then / samp_rate; without any rx_time tag, from ``start_time`` + sample count / samp_rate.
 A tag whose time disagrees with the sample count by more than 1.5 samples (a receiver overflow, a gap in a
-recording) restarts the window at the tag: the partial window before it gives no reading, and the sounder's
-code phase prediction is moved by the gap.
+recording) restarts the window at the tag: the partial window before it gives no reading (and no item on the
+float outputs), and the sounder's code phase prediction is moved by the gap. Every such gap is counted
+(``overflows()``, ``lost_samples()``, ``gap_list()``: core.realtime.GapCounter), so that an app can report the
+receiver's overflows; a reading never spans a gap and its time is always the tag's plus the samples since.
 
 A window of bad samples (more than ``max_bad_fraction`` NaN/inf) gives no ``meas`` message and NaN on both float
 outputs, so that the streams stay one item per period. Counters: ``bad_samples()``, ``dropped_periods()``.
@@ -20,6 +22,7 @@ import numpy as np
 import pmt
 from gnuradio import gr
 
+from .core.realtime import GapCounter
 from .core.sounder import PnSounder
 from .core.waveform import PilotSpec
 from .pmtutil import to_pmt
@@ -60,8 +63,11 @@ class pn_sounder(gr.basic_block):
         self._ref_off = 0
         self._ref_s, self._ref_f = math.floor(self.start_time), self.start_time - math.floor(self.start_time)
         self._have_tag = False
-        self._last_start_time = None  # time of the previous processed window's first sample
+        self._base_s = self._ref_s
+        self._last_start_time = None  # time (less _base_s) of the previous processed window's first sample
         self.gaps = 0
+        self.gap_counter = GapCounter(self.fs)
+        self._fed_tag = -1  # offset of the last tag the gap counter saw (a restarted window sees a tag twice)
         self._warned_rate = False
         self.set_relative_rate(1.0 / self.L)
         self.set_tag_propagation_policy(gr.TPP_DONT)
@@ -81,6 +87,18 @@ class pn_sounder(gr.basic_block):
     def dropped_periods(self):
         return self.sounder.dropped_periods + self.gaps
 
+    def overflows(self):
+        """Gaps in the stream (rx_time tags that disagree with the sample count: a receiver's overflows)."""
+        return self.gap_counter.overflows
+
+    def lost_samples(self):
+        """Samples missing in those gaps (from the tags' times)."""
+        return self.gap_counter.lost_samples
+
+    def gap_list(self):
+        """The gaps seen: dicts offset, t, lost_samples, gap_s (the most recent ones)."""
+        return list(self.gap_counter.gaps)
+
     def locked(self):
         return self.sounder.locked
 
@@ -94,6 +112,10 @@ class pn_sounder(gr.basic_block):
     def _time_at(self, offset):
         return self._ref_s + (self._ref_f + (offset - self._ref_off) / self.fs)
 
+    def _rel_at(self, offset):
+        """Time of sample ``offset`` less the whole seconds ``_base_s`` (small: no precision lost at UNIX time)."""
+        return (self._ref_s - self._base_s) + self._ref_f + (offset - self._ref_off) / self.fs
+
     def _check_tags(self, start, end):
         """Take the rx_time tags in [start, end) (absolute offsets) as the time reference. Returns the offset
         of the first one that is a discontinuity after ``start`` (the window must restart there), else None."""
@@ -101,8 +123,17 @@ class pn_sounder(gr.basic_block):
             rt = rx_time_of(tag.value)
             if rt is None:
                 continue
-            jump = abs(rt[0] + rt[1] - self._time_at(tag.offset)) * self.fs > 1.5
+            if tag.offset > self._fed_tag:
+                self._fed_tag = tag.offset
+                self.gap_counter.tag(tag.offset, rt[0], rt[1])
+            # seconds and fraction apart: no precision lost at UNIX times
+            since = self._ref_f + (tag.offset - self._ref_off) / self.fs  # expected time less _ref_s
+            jump = abs((rt[0] - self._ref_s) + rt[1] - since) * self.fs > 1.5
             self._ref_off, self._ref_s, self._ref_f = tag.offset, rt[0], rt[1]
+            if not self._have_tag:  # the first tag's whole seconds: the base of the relative times
+                if self._last_start_time is not None:
+                    self._last_start_time += self._base_s - rt[0]
+                self._base_s = rt[0]
             self._have_tag = True
             if jump and tag.offset > start:
                 return tag.offset
@@ -133,12 +164,13 @@ class pn_sounder(gr.basic_block):
                 consumed = restart - nread
                 self.gaps += 1
                 continue
-            t_start = self._time_at(start)
+            t_start = self._rel_at(start)
             if self._last_start_time is not None:
                 gap = (t_start - (self._last_start_time + L / self.fs)) * self.fs
                 if abs(gap) > 1.5:
                     self.sounder.shift(gap)
-            reading = self.sounder.process_period(inp[consumed:consumed + L], t_start + (L / 2.0) / self.fs)
+            reading = self.sounder.process_period(inp[consumed:consumed + L],
+                                                  self._base_s + (t_start + (L / 2.0) / self.fs))
             self._last_start_time = t_start
             if reading is None:
                 o_pow[produced] = np.nan
