@@ -10,8 +10,10 @@ stderr (at most one line a second), and the next sample delivered carries a fres
 The generator: ``kind`` "pn" (the AFAR pilot at ``ecn0_db`` Ec/N0 and ``cfo_hz`` in white noise), "file" (a
 cfile at ``path``, in a loop), "noise" (white noise only: the pilot absent), or any Python callable given as
 ``generator`` (n -> samples, or (samples, [(offset, t)]) for a generator with gaps of its own, e.g.
-``IqTwin.generate``; optional ``.skip(n)``). ``epoch``: the time of the first sample (seconds; "now": the
-host's UNIX time at start, as a B210 after set_time_now).
+``IqTwin.generate``; optional ``.skip(n)``, or ``skip=``). ``epoch``: the time of the first sample (seconds;
+"now": the host's UNIX time at start, as a B210 after set_time_now; or a callable called at start).
+``on_gap(dict)`` is called (in the block's thread) for every gap as the first sample after it leaves: t (its
+time), lost_samples, overflows (the count so far).
 
 Counters: ``overflows()``, ``lost_samples()``, ``late_samples()`` (the generator itself could not keep up:
 skipped, counted apart), ``stats()`` (all of them, JSON-ready).
@@ -55,7 +57,8 @@ class realtime_source(gr.sync_block):
     """Samples made on the wall clock, dropped when not taken (see the module documentation)."""
 
     def __init__(self, samp_rate=2e6, kind="pn", path="", ecn0_db=10.0, cfo_hz=0.0, seed=0, generator=None,
-                 epoch=0.0, buffer_s=0.25, chunk=16384, print_overflows=True, on_time=None):
+                 epoch=0.0, buffer_s=0.25, chunk=16384, print_overflows=True, on_time=None, skip=None,
+                 on_gap=None):
         gr.sync_block.__init__(self, name="afar_realtime_source", in_sig=None, out_sig=[np.complex64])
         self.fs = float(samp_rate)
         gen = generator if generator is not None else make_generator(kind, samp_rate, path, ecn0_db, cfo_hz, seed)
@@ -68,11 +71,16 @@ class realtime_source(gr.sync_block):
         self._o_last = 0.0
         self._o_pending = 0
         self._o_lock = threading.Lock()
-        self.producer = WallClockProducer(gen, self.fs, epoch=0.0 if epoch == "now" else float(epoch),
-                                          chunk=int(chunk), capacity=max(int(chunk), int(round(buffer_s * self.fs))),
-                                          skip=getattr(generator, "skip", None) if generator is not None else None,
-                                          on_overflow=self._on_overflow, on_time=on_time)
+        if skip is None:
+            skip = getattr(generator if generator is not None else gen, "skip", None)
+        self.producer = WallClockProducer(gen, self.fs, epoch=0.0 if (epoch == "now" or callable(epoch))
+                                          else float(epoch), chunk=int(chunk),
+                                          capacity=max(int(chunk), int(round(buffer_s * self.fs))),
+                                          skip=skip, on_overflow=self._on_overflow, on_time=on_time)
         self.ring = self.producer.ring
+        self.on_gap = on_gap
+        self.gaps = 0
+        self._next_v = None
         self._first = True
 
     # -- counters
@@ -104,10 +112,10 @@ class realtime_source(gr.sync_block):
 
     # -- streaming
     def start(self):
-        if self._epoch == "now":
-            t = time.time()
+        if self._epoch == "now" or callable(self._epoch):
+            t = time.time() if self._epoch == "now" else float(self._epoch())
             p = self.producer
-            p.epoch_s, p.epoch_f = int(t), t - int(t)
+            p.epoch_s, p.epoch_f = int(t // 1), float(t - t // 1)
         self.producer.start()
         return True
 
@@ -127,10 +135,18 @@ class realtime_source(gr.sync_block):
             return 0
         out[:n] = x
         base = self.nitems_written(0)
+        base_v = self._next_v  # the virtual index sample 0 of this call has, were the stream continuous
         for off, v in marks:
             secs, frac = self.producer.time_of(v)
             self.add_item_tag(0, base + off, _RX_TIME, rx_time_pmt(secs, frac))
             if self._first:
                 self.add_item_tag(0, base + off, _RX_RATE, pmt.from_double(self.fs))
                 self._first = False
+            if base_v is not None and v != base_v + off:
+                self.gaps += 1
+                if self.on_gap is not None:
+                    self.on_gap({"t": secs + frac, "lost_samples": int(v - (base_v + off)),
+                                 "overflows": self.ring.overflows})
+            base_v = v - off
+        self._next_v = None if base_v is None else base_v + n
         return n

@@ -22,6 +22,14 @@ The sounder runs in a process of its own (apps/sounder_process.py: samples and r
 ZMQ sockets), so that the twin and the sounder do not take turns on Python's GIL: both cores work
 (``sounder_process=False`` keeps everything in one process).
 
+With ``realtime=True`` (``afar_sim --iq --realtime``) the mission runs on the wall clock, as on the drone:
+the clock is a :class:`~afar_blocks.core.clock.WallClock`, the vehicle emulator flies at 1x, and the twin's
+samples come from a :class:`~afar_blocks.realtime_source.realtime_source` producer thread that makes them as
+their time comes and drops what the sounder does not take in time (a B210's overflow, with its fresh rx_time
+tag); nothing waits for anything. ``realtime_stats()`` gives the overflows, the samples lost (and those the twin
+itself could not make in time), the producer's CPU time, and each reading's latency (the mission clock when its
+``meas`` message arrived, less its time ``t``: at least half a PN period, the window's middle being its time).
+
 Faults (:func:`~afar_blocks.core.mission_record.parse_fault` dicts, times after takeoff) are injected from a
 thread that sleeps on the mission clock: GPS dropout (VehicleSim.gps_dropout), link down
 (VehicleSim.pause/resume), an interference burst and a stream gap (twin_source's hooks, placed a second ahead).
@@ -36,7 +44,7 @@ import time
 import pmt
 from gnuradio import blocks, gr
 
-from ..core.clock import SimClock
+from ..core.clock import SimClock, WallClock
 from ..core.field import AFAR_FIELD
 from ..core.geodesy import distance_m
 from ..core.mission import Mission, MissionConfig
@@ -233,7 +241,8 @@ class IqMission(gr.top_block):
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),
                  speedup: float = 0.0, resume: dict | None = None, resume_records=None,
                  events: queue.Queue | None = None, field=AFAR_FIELD, chunk: int = TWIN_CHUNK,
-                 connect_timeout_s: float = 30.0, sounder_process: bool = True):
+                 connect_timeout_s: float = 30.0, sounder_process: bool = True, realtime: bool = False,
+                 buffer_s: float = 0.25):
         gr.top_block.__init__(self, "afar_sim_iq")
         from ..sim.vehicle import VehicleSim
         cfg = dict(config or {})
@@ -243,12 +252,17 @@ class IqMission(gr.top_block):
         self.faults = sorted((dict(f) for f in faults), key=lambda f: f["t"])
         self.external = bool(autopilot)
         self.sounder_process = bool(sounder_process)
+        self.realtime = bool(realtime)
+        self.buffer_s = float(buffer_s)
         self.sounder = None
+        self.source = None
+        if self.realtime and (autopilot or speedup):
+            raise ValueError("--realtime runs the built-in vehicle emulator at 1x: leave out --autopilot and --speedup")
         if self.external and any(f["kind"] in ("gps_dropout", "link_down") for f in self.faults):
             raise ValueError("GPS dropout and link-down faults need the built-in vehicle emulator, not --autopilot")
         pos = (resume or {}).get("position")
         t_start = float(resume["t"]) if resume and resume.get("t") is not None and not self.external else 0.0
-        self.clock = SimClock(t_start, wall_timeout=60.0)
+        self.clock = WallClock(t_start) if self.realtime else SimClock(t_start, wall_timeout=60.0)
         self.vehicle = None
         if not self.external:
             vp = dict(cfg.get("vehicle") or {})
@@ -285,24 +299,29 @@ class IqMission(gr.top_block):
                chunk, connect_timeout_s, connection, mission_clock, truth):
         from .. import pn_sounder, twin_source
         twin_clock = self.clock
-        self.twin = twin_source(self.rover[0], self.rover[1], seed=int(seed), clock=twin_clock, truth=truth,
-                                max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True)
-        # Full chunks: GNU Radio would otherwise call work with whatever buffer space is free (a few thousand
-        # samples), which halves the twin's speed.
-        lvl = self.twin.logger.get_string_level()
-        self.twin.logger.set_level("warn")  # GNU Radio says so at "info" on stdout, amid the mission's output
-        self.twin.set_min_output_buffer(4 * int(chunk))
-        self.twin.logger.set_level(lvl)
-        self.twin.set_min_noutput_items(int(chunk))
+        if self.realtime:
+            self._build_realtime(seed, truth)
+            head = self.source
+        else:
+            self.twin = twin_source(self.rover[0], self.rover[1], seed=int(seed), clock=twin_clock, truth=truth,
+                                    max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True)
+            # Full chunks: GNU Radio would otherwise call work with whatever buffer space is free (a few
+            # thousand samples), which halves the twin's speed.
+            lvl = self.twin.logger.get_string_level()
+            self.twin.logger.set_level("warn")  # GNU Radio says so at "info" on stdout, amid the mission's output
+            self.twin.set_min_output_buffer(4 * int(chunk))
+            self.twin.logger.set_level(lvl)
+            self.twin.set_min_noutput_items(int(chunk))
+            head = self.twin
         if self.sounder_process:
             from .sounder_process import RemoteSounder
             self.sounder = RemoteSounder(samp_rate=SAMP_RATE)  # the other core
-            self.connect(self.twin, self.sounder)
+            self.connect(head, self.sounder)
             meas_block = self.sounder.meas_block
         else:
             self.sounder = pn_sounder(samp_rate=SAMP_RATE)
             self._nulls = [blocks.null_sink(gr.sizeof_float), blocks.null_sink(gr.sizeof_float)]
-            self.connect(self.twin, self.sounder)
+            self.connect(head, self.sounder)
             self.connect((self.sounder, 0), self._nulls[0])
             self.connect((self.sounder, 1), self._nulls[1])
             meas_block = self.sounder
@@ -314,7 +333,11 @@ class IqMission(gr.top_block):
         self.chain = MissionChain(self, meas_block, "meas", connection=connection, clock=mission_clock,
                                   preset=preset, config=cfg, recorder=recorder, zmq=zmq, allow_remote=allow_remote,
                                   events=self.events, field=field, mission=mission, strategy=strategy)
-        if self.external:
+        if self.realtime:
+            # the reading latency: the mission clock when a reading arrives, less its time
+            self.latency_tap = MessageTap(("meas",), self._on_reading)
+            self.msg_connect(meas_block, "meas", self.latency_tap, "meas")
+        elif self.external:
             self.msg_connect(self.chain.bridge, "telemetry", self.twin, "telemetry")
         else:
             self.pace = PaceGate(mission)
@@ -324,11 +347,68 @@ class IqMission(gr.top_block):
         self.recorder = recorder
         if self.external:
             self._sync_external(connect_timeout_s, resume)
-        else:
+        elif not self.realtime:
             st = self.vehicle.state()
             # the twin's pace-maker starts from the vehicle's state: no wait for a first telemetry message
             self.twin.twin.add_telemetry({"t": self.clock.now(), "lat": st.lat, "lon": st.lon, "alt_m": st.alt_m,
                                           "heading_deg": st.heading_deg})
+
+    # -- on the wall clock ---------------------------------------------------------------------------------
+    def _build_realtime(self, seed, truth):
+        """The twin's core in a wall-clock producer thread (realtime_source): it makes the samples as their time
+        comes on the mission's WallClock and drops what the sounder does not take, as a B210 does."""
+        from .. import realtime_source
+        from ..sim.twin_iq import IqTwin
+        self.twin = IqTwin(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now())
+        self.latencies = []   # (t of the reading, latency s)
+        self.overflow_log = []
+
+        def epoch():  # the stream starts now, on the mission clock: the twin's first sample is this instant
+            t = self.clock.now()
+            self.twin.set_time(t)
+            return t
+        self.source = realtime_source(samp_rate=SAMP_RATE, generator=self.twin.generate, skip=self.twin.skip,
+                                      epoch=epoch, buffer_s=self.buffer_s, chunk=16384, print_overflows=True,
+                                      on_gap=self._on_gap)
+
+    def _on_gap(self, gap):
+        """A gap in the stream as the sounder will see it (an overflow, the twin late, or an injected gap):
+        one log line each, written as the first sample after it leaves the source."""
+        rec = {"kind": "overflow", "t": self.clock.now(), "t_resume": gap["t"], "lost_samples": gap["lost_samples"],
+               "overflows": gap["overflows"], "lost_total": self.source.lost_samples(),
+               "late_total": self.source.late_samples()}
+        self.overflow_log.append(rec)
+        if self.recorder is not None:
+            self.recorder.write(rec)
+
+    def _on_reading(self, port, msg):
+        t = msg.get("t")
+        if isinstance(t, (int, float)) and math.isfinite(t):
+            self.latencies.append((float(t), self.clock.now() - float(t)))
+
+    def realtime_stats(self) -> dict | None:
+        """Overflows, lost samples, the twin's own lateness and CPU, and the readings' latency (p50, p99, max,
+        and how many were later than one PN period past their window's end)."""
+        if not self.realtime:
+            return None
+        import numpy as np
+        st = self.source.stats()
+        lat = np.array([x[1] for x in list(self.latencies)], float)
+        period = 4095 * 16 / SAMP_RATE
+        out = {k: st[k] for k in ("overflows", "lost_samples", "late_events", "late_samples", "produced",
+                                  "delivered", "ring_capacity", "ring_max_fill", "max_lag_s")}
+        out["buffer_s"] = self.buffer_s
+        w = st["producer_wall_s"]
+        out["twin_cpu_fraction"] = st["producer_cpu_s"] / w if w > 0 else None
+        out["readings_timed"] = int(lat.size)
+        if lat.size:
+            out.update(latency_p50_s=float(np.percentile(lat, 50)), latency_p99_s=float(np.percentile(lat, 99)),
+                       latency_max_s=float(lat.max()), latency_min_s=float(lat.min()),
+                       late_readings=int(np.sum(lat > 1.5 * period)))
+        if hasattr(self.sounder, "overflows"):
+            out["sounder_gaps"] = int(self.sounder.overflows())
+            out["sounder_lost_samples"] = int(self.sounder.lost_samples())
+        return out
 
     # -- an external autopilot ------------------------------------------------------------------------------
     def _sync_external(self, timeout_s, resume):
@@ -383,7 +463,8 @@ class IqMission(gr.top_block):
     def end(self):
         """Stop everything (idempotent): the clock first, so that no thread waits on simulated time."""
         self._stop_faults.set()
-        self.clock.close()
+        if hasattr(self.clock, "close"):  # a SimClock (a WallClock has no sleepers to wake)
+            self.clock.close()
         self.stop()
         self.wait()
         if self.vehicle is not None:
@@ -448,10 +529,12 @@ class IqMission(gr.top_block):
         wall = time.monotonic() - self.wall0 if self.wall0 else 0.0
         s = {"sim_s": self.now(), "wall_s": wall, "x_real_time": self.now() / wall if wall > 0 else None,
              "readings": self.sounder.readings(), "dropped_periods": self.sounder.dropped_periods(),
-             "twin_sync_timeouts": self.twin.sync_timeouts, "filter": self.chain.filter.counts(),
+             "twin_sync_timeouts": getattr(self.twin, "sync_timeouts", 0), "filter": self.chain.filter.counts(),
              "paced_wall_s": getattr(getattr(self, "pace", None), "held_s", 0.0),
              "bridge": {k: v for k, v in self.chain.bridge.stats().items()
                         if k in ("telemetry", "link_losses", "targets_sent", "fence_blocked", "internal_errors")}}
+        if self.realtime:
+            s["realtime"] = self.realtime_stats()
         if self.vehicle is not None:
             vs = self.vehicle.stats()
             # every position target that reached the emulator, as it decoded it from the wire

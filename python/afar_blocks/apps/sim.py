@@ -2,7 +2,7 @@
 
     afar_sim [--iq | --readings] [--preset default|paper|lawnmower] [--config FILE] [--seed N]
              [--rover LAT,LON] [--out DIR] [--marks 180,600] [--duration S] [--speedup K]
-             [--zmq ENDPOINT|none] [--autopilot CONNECTION] [--resume LOG]
+             [--zmq ENDPOINT|none] [--autopilot CONNECTION] [--resume LOG] [--realtime]
              [--fault KIND:T[:DURATION[:INR_DB]]] ... [-q]
 
 ``--iq`` (the default) flies the real flowgraph on the IQ-level twin (apps/iq_mission.py): twin_source ->
@@ -17,6 +17,10 @@ Marks and the search's length come from the config (``mission.marks_s``, ``missi
 Outputs in ``--out`` (default out/sim): mission.jsonl (the log, append-only JSON lines), readings.csv (IQ
 level) and samples.csv, estimates.json (the marks with their errors against the truth), map_<mark>.png at
 each mark, path.geojson and path.kml, summary.json; a summary on screen.
+
+``--realtime`` runs the IQ-level mission on the wall clock as on the drone: the emulator at 1x, the twin's samples
+from a producer thread that does not wait (dropped, as a B210 overflows, when the sounder falls behind); the log
+has an ``overflow`` record per gap and the summary the overflows, lost samples and readings' latency.
 
 ``--autopilot tcp:127.0.0.1:5760`` flies an external MAVLink autopilot (ArduPilot SITL started at the AFAR
 launch point) instead of the emulator, on the autopilot's clock. ``--resume out/sim/mission.jsonl`` continues
@@ -83,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="LOG", default=None, help="continue the mission of this mission.jsonl")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T[:S[:INR_DB]]",
                    help="inject a fault at T s after takeoff (repeatable; see below)")
+    p.add_argument("--realtime", action="store_true",
+                   help="IQ level on the wall clock, as on the drone: the vehicle emulator at 1x, the twin's samples "
+                        "made as their time comes and dropped when the sounder does not take them (a B210's "
+                        "overflow); the summary gives overflows, lost samples and the readings' latency")
     p.add_argument("--one-process", action="store_true",
                    help="keep the sounder in this process (by default it runs in a child process, on the other core)")
     p.add_argument("-q", "--quiet", action="store_true", help="only the marks and the summary")
@@ -294,6 +302,9 @@ def _run(args) -> int:
     s, resume, records = _settings(args)
     if args.speedup < 0 or not math.isfinite(args.speedup):
         raise ValueError("--speedup must be >= 0")
+    if args.realtime and (s["level"] == "readings" or args.autopilot or args.speedup):
+        raise ValueError("--realtime is the IQ-level mission with the built-in emulator at 1x: leave out "
+                         "--readings, --autopilot and --speedup")
     if args.autopilot and s["level"] == "readings":
         raise ValueError("--autopilot flies the IQ-level mission: leave out --readings")
     if resume is not None and resume["done"]:
@@ -356,7 +367,7 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
                          faults=[f for f in s["faults"] if resume is None or resume.get("t_mission") is None
                                  or f["t"] > resume["t_mission"]],
                          speedup=args.speedup, resume=resume, resume_records=records, events=events,
-                         sounder_process=not args.one_process)
+                         sounder_process=not args.one_process, realtime=args.realtime)
     try:
         tb = make(zmq)
     except ValueError as exc:
@@ -458,6 +469,13 @@ def _print_summary(pr, res, st):
     if sim is not None and wall:
         lines.append(f"  time: {sim:.1f} s simulated in {wall:.1f} s of wall time (x{sim / wall:.1f} real time)"
                      + (f", {st.get('readings')} readings" if st.get("readings") is not None else ""))
+    rt = st.get("realtime")
+    if rt:
+        lat = (f"; reading latency p50 {rt['latency_p50_s'] * 1e3:.0f} ms, p99 {rt['latency_p99_s'] * 1e3:.0f} ms, "
+               f"max {rt['latency_max_s'] * 1e3:.0f} ms" if rt.get("readings_timed") else "")
+        lines.append(f"  real time: {rt['overflows']} overflows, {rt['lost_samples']} samples lost, "
+                     f"{rt['late_samples']} the twin made late{lat}; the twin's thread used "
+                     f"{100 * (rt.get('twin_cpu_fraction') or 0):.0f} % of a core")
     lines.append(f"  {'mark':>6s} {'t_mission':>9s} {'lat':>11s} {'lon':>12s} {'sigma_m':>8s} {'error_m':>8s}")
     for m in res.get("marks", []):
         lines.append(f"  {m['mark']:>6s} {m.get('t_mission', math.nan):9.1f} {m['lat']:11.6f} {m['lon']:12.6f} "

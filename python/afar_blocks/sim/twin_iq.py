@@ -282,6 +282,18 @@ class IqTwin:
             y *= np.float32(self.gain)
         return y
 
+    def skip(self, n: int) -> None:
+        """Move on by ``n`` samples without making them (a wall-clock producer that fell behind: they never
+        reach the receiver, the next sample is tagged). Cheap: the carrier phase moves by the drawn offset
+        only, the fading is drawn afresh for the periods ahead as for any later time."""
+        n = int(n)
+        if n <= 0:
+            return
+        self.phase = (self.phase + 2 * math.pi * self.channel.draw.cfo_hz * n / self.fs) % (2 * math.pi)
+        self.v += n
+        self.dropped += n
+        self._tag_next = True
+
     def generate(self, n: int):
         """The next ``n`` output samples and the time tags [(offset, t)] to attach (the first sample of the
         stream and the first after each gap)."""
