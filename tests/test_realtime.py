@@ -154,7 +154,8 @@ def test_realtime_source_keeps_up_with_a_consumer_that_does():
     tb.wait()
     st = src.stats()
     assert st["lost_samples"] == 0 and st["overflows"] == 0 and st["late_samples"] == 0
-    assert [k for _, k, _ in sink.tags] == ["rx_time", "rx_rate"] and sink.n == st["delivered"]
+    assert [k for _, k, _ in sink.tags] == ["rx_time", "rx_rate"]
+    assert 0 <= st["delivered"] - sink.n <= 1 << 17  # at most what sat in GNU Radio's buffer at the stop
     # ~1.5 s of samples (the wall clock: start-up and the last chunk in flight allow some slack)
     assert 1.0 * FS < st["delivered"] <= 1.6 * FS
 
