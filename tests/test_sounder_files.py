@@ -286,6 +286,11 @@ def test_record_top_block_with_a_stand_in_for_the_b210(tmp_path):
     assert [c.sample_start for c in rec.captures] == [0, gap_at]
     assert rec.rx_times()[1][2] == pytest.approx(t0f + (gap_at + lost) / FS)
     assert np.allclose(rec.read(0, 100), x[:100], atol=1 / 32768)
+    # the overflow is an annotation of the gap, with the samples lost, and counted in the global fields
+    ann = [a for a in rec.meta["annotations"] if a.get("core:label") == "overflow"]
+    assert [(a["core:sample_start"], a["afar:lost_samples"]) for a in ann] == [(gap_at, lost)]
+    assert rec.meta["global"]["afar:overflows"] == 1 and rec.meta["global"]["afar:lost_samples"] == lost
+    assert (tb.sink.overflows(), tb.sink.lost_samples()) == (1, lost)
     # replay: the periods after the gap carry the time after the gap
     snd_t = []
     tb2 = gr.top_block()

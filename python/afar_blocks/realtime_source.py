@@ -80,6 +80,7 @@ class realtime_source(gr.sync_block):
         self.ring = self.producer.ring
         self.on_gap = on_gap
         self.gaps = 0
+        self._gap_list = []
         self._next_v = None
         self._first = True
 
@@ -95,6 +96,11 @@ class realtime_source(gr.sync_block):
 
     def stats(self):
         return self.producer.snapshot()
+
+    def gap_list(self):
+        """The gaps in the delivered stream (overflows, and the generator's own lateness or gaps), as the
+        downstream sees them: dicts offset (first sample after), t, lost_samples, overflows (the most recent)."""
+        return list(self._gap_list)
 
     # -- UHD's "O"
     def _on_overflow(self, n):
@@ -144,9 +150,13 @@ class realtime_source(gr.sync_block):
                 self._first = False
             if base_v is not None and v != base_v + off:
                 self.gaps += 1
+                g = {"offset": base + off, "t": secs + frac, "lost_samples": int(v - (base_v + off)),
+                     "overflows": self.ring.overflows}
+                self._gap_list.append(g)
+                if len(self._gap_list) > 10000:
+                    del self._gap_list[:5000]
                 if self.on_gap is not None:
-                    self.on_gap({"t": secs + frac, "lost_samples": int(v - (base_v + off)),
-                                 "overflows": self.ring.overflows})
+                    self.on_gap(g)
             base_v = v - off
         self._next_v = None if base_v is None else base_v + n
         return n

@@ -7,7 +7,9 @@ Writes OUT.sigmf-data as it goes and OUT.sigmf-meta every 10 s and at the end. T
 host's UNIX time and streaming starts at a timed instant, so the first capture's core:datetime is the exact time
 of the first sample; every later rx_time tag (after an overflow, when samples were lost) starts a new capture
 with its own core:datetime, so a replay times every reading right. ci16_le (the default) stores the B210's
-samples as they come over the wire (sc16); cf32_le stores complex float32. Ctrl-C stops cleanly (the
+samples as they come over the wire (sc16); cf32_le stores complex float32. Each overflow (a tag after lost
+samples) is also a SigMF annotation of the gap (label "overflow", ``afar:lost_samples``), counted in the
+global ``afar:overflows`` / ``afar:lost_samples``, and said on stderr as it happens and in the last line. Ctrl-C stops cleanly (the
 recording is complete up to that point). Replay it with ``afar_replay OUT -o READINGS.csv``.
 
 :class:`Recorder` is a ``gr.top_block`` whose source is a method (``make_source``), so that the tests can put a
@@ -69,11 +71,20 @@ def main(argv=None) -> int:
         return 1
     print(f"{PROG}: recording {options.freq / 1e9:.6f} GHz at {options.samp_rate:g} S/s, gain {options.gain:g} dB "
           f"to {tb.sink.writer.meta_path} ({options.datatype}); Ctrl-C stops", file=sys.stderr)
-    run(tb, duration=options.duration)
-    tb.sink.close()
-    w = tb.sink.writer
+    sink = tb.sink
+
+    def progress():
+        for g in sink.new_gaps():
+            print(f"\n{PROG}: overflow: {g['lost_samples']} samples ({g['gap_s'] * 1e3:.1f} ms) lost before "
+                  f"sample {g['offset']} ({sink.overflows()} overflows, {sink.lost_samples()} samples lost so far)",
+                  file=sys.stderr)
+    run(tb, duration=options.duration, progress=progress, every=0.5)
+    sink.close()
+    progress()
+    w = sink.writer
     print(f"{PROG}: {w.num_samples} samples ({w.num_samples / options.samp_rate:.1f} s), "
-          f"{len(w.metadata()['captures'])} capture(s) in {w.meta_path}", file=sys.stderr)
+          f"{len(w.metadata()['captures'])} capture(s) in {w.meta_path}; {sink.overflows()} overflows, "
+          f"{sink.lost_samples()} samples lost", file=sys.stderr)
     return 0
 
 

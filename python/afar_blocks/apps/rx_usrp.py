@@ -9,7 +9,9 @@
 Every PN period (32.76 ms) gives one reading, printed on stdout (unless --quiet), appended to --csv, and
 published as JSON on a ZMQ PUB socket (topic ``meas``, loopback unless --allow-remote) with --publish. The
 USRP's clock is set to the host's UNIX time at start, so the readings' ``t`` (from the rx_time tags) is UNIX time.
-Ctrl-C stops cleanly.
+The USRP's overflows (an rx_time tag after lost samples; UHD prints "O") are counted by the sounder, said on
+stderr as they come (the samples lost, the total so far), in the mission log (``overflow`` records) and in the
+last line. Ctrl-C stops cleanly.
 
 The mission (``--autopilot CONNECTION``, the flight controller's MAVLink: a serial device, ``udpin:...`` or
 ``tcp:...``): the readings go through sample_filter to mission_control, which flies the drone through
@@ -158,7 +160,22 @@ def main(argv=None, flowgraph=None) -> int:
         return 1
     print(f"{PROG}: receiving at {options.freq / 1e9:.6f} GHz, {options.samp_rate:g} S/s, gain {options.gain:g} dB"
           f"{'; publishing on ' + tb.publisher.endpoint if tb.publisher else ''}; Ctrl-C stops", file=sys.stderr)
-    progress = None
+    snd = tb.sounder
+    reported = [0]
+
+    def overflows():
+        """New gaps in the stream (from the sounder's rx_time tags): a line each, and a log record."""
+        gaps = snd.gap_list() if hasattr(snd, "gap_list") else []
+        total = snd.overflows() if hasattr(snd, "overflows") else 0
+        new = gaps[max(0, len(gaps) - (total - reported[0])):] if total > reported[0] else []
+        reported[0] = total
+        for g in new:
+            print(f"{PROG}: overflow: {g['lost_samples']} samples ({g['gap_s'] * 1e3:.1f} ms) lost, stream resumed "
+                  f"at t={g['t']:.6f} ({total} overflows, {snd.lost_samples()} samples lost so far)", file=sys.stderr)
+            if tb.mission is not None:
+                tb.recorder.write({"kind": "overflow", "t": g["t"], "lost_samples": g["lost_samples"],
+                                   "overflows": total, "lost_total": snd.lost_samples()})
+    progress = overflows
     if tb.mission is not None:
         ch = tb.mission
         print(f"{PROG}: mission ({options.preset}) with the autopilot at {options.autopilot}"
@@ -167,6 +184,7 @@ def main(argv=None, flowgraph=None) -> int:
 
         def progress():
             from .plots import plot_map
+            overflows()
             while not tb.events.empty():
                 kind, msg = tb.events.get_nowait()
                 if kind in ("target", "command") and options.dry_run:
@@ -185,6 +203,7 @@ def main(argv=None, flowgraph=None) -> int:
                 print(f"{PROG}: the mission is complete (landed, both estimates given): Ctrl-C to stop",
                       file=sys.stderr)
     run(tb, duration=options.duration, progress=progress, every=0.5)
+    overflows()
     tb.readings.close()
     if tb.mission is not None:
         from .plots import plot_map
@@ -197,7 +216,8 @@ def main(argv=None, flowgraph=None) -> int:
               f"{', '.join(e['mark'] for e in res['marks']) or 'none'}; files in {res['out']}", file=sys.stderr)
     s = tb.sounder
     print(f"{PROG}: {tb.readings.count} readings ({tb.readings.detected} with the pilot), {s.bad_samples()} bad "
-          f"samples, {s.dropped_periods()} periods without a reading", file=sys.stderr)
+          f"samples, {s.dropped_periods()} periods without a reading, {getattr(s, 'overflows', int)()} overflows "
+          f"({getattr(s, 'lost_samples', int)()} samples lost)", file=sys.stderr)
     return 0
 
 

@@ -14,6 +14,7 @@ import pmt
 from gnuradio import gr
 
 from ..core.readings import COLUMNS, ReadingsCsvWriter
+from ..core.realtime import GapCounter
 from ..core.recording import SigmfWriter
 from ..pmtutil import from_pmt
 from ..pn_sounder import rx_time_of
@@ -76,8 +77,11 @@ class SigmfFileSink(gr.sync_block):
     """Writes its input to a SigMF recording (core.recording.SigmfWriter). Input complex64 (``ci16=False``) or
     int16 I/Q pairs as UHD's sc16 gives them (``ci16=True``, written as they are). Every ``rx_time`` tag
     becomes a capture segment whose core:datetime is that tag's time (the first sample, and each discontinuity
-    such as an overflow); ``first_time`` (seconds) stands in when the stream carries no tag at sample 0. The
-    metadata is rewritten every ``meta_every`` seconds of samples and at stop."""
+    such as an overflow); ``first_time`` (seconds) stands in when the stream carries no tag at sample 0. A tag
+    that disagrees with the sample count (a USRP overflow: samples lost) is also an annotation of the gap
+    (core.recording.SigmfWriter.annotate_gap), counted in ``overflows()`` / ``lost_samples()``; ``new_gaps()``
+    hands the app the gaps not yet reported. The metadata is rewritten every ``meta_every`` seconds of samples
+    and at stop."""
 
     def __init__(self, path, samp_rate, *, datatype="cf32_le", ci16_input=False, frequency=None, first_time=None,
                  description="", hw="", meta_every=10.0):
@@ -91,7 +95,22 @@ class SigmfFileSink(gr.sync_block):
         self._meta_every = int(max(1.0, meta_every * samp_rate))
         self._next_meta = self._meta_every
         self.captures = 0
+        self.gap_counter = GapCounter(samp_rate)
+        self._reported = 0
         self._closed = False
+
+    def overflows(self):
+        return self.gap_counter.overflows
+
+    def lost_samples(self):
+        return self.gap_counter.lost_samples
+
+    def new_gaps(self):
+        """The gaps seen since the last call (dicts offset, t, lost_samples, gap_s)."""
+        g = self.gap_counter.gaps
+        self._reported = min(self._reported, len(g))
+        out, self._reported = g[self._reported:], len(g)
+        return out
 
     def work(self, input_items, output_items):
         x = input_items[0]
@@ -101,11 +120,16 @@ class SigmfFileSink(gr.sync_block):
         if base == 0 and self.writer.num_samples == 0 and not any(t.offset == 0 for t in tags):
             ft = self.first_time
             self.writer.add_capture(0, rx_time=None if ft is None else (math.floor(ft), ft - math.floor(ft)))
+            if ft is not None:
+                self.gap_counter.tag(0, math.floor(ft), ft - math.floor(ft))
         for t in tags:
             rt = rx_time_of(t.value)
             if rt is not None:
                 self.writer.add_capture(int(t.offset), rx_time=rt)
                 self.captures += 1
+                gap = self.gap_counter.tag(int(t.offset), *rt)
+                if gap is not None:
+                    self.writer.annotate_gap(int(t.offset), gap["lost_samples"], t=gap["t"])
         self.writer.write(x)
         if self.writer.num_samples >= self._next_meta:
             self.writer.flush_meta()

@@ -362,6 +362,20 @@ class SigmfWriter:
         a.update(extra)
         self._annotations.append(a)
 
+    def annotate_gap(self, sample_start: int, lost_samples: int, t: float | None = None) -> None:
+        """A receiver overflow: ``lost_samples`` samples are missing just before sample ``sample_start`` (whose
+        capture has the time after the gap). An annotation of no samples at that point (label "overflow"), and
+        the totals in the global fields ``afar:overflows`` and ``afar:lost_samples``."""
+        extra = {"core:label": "overflow", "afar:lost_samples": int(lost_samples),
+                 "afar:gap_s": int(lost_samples) / self.samp_rate}
+        if t is not None:
+            extra["afar:resume_time"] = float(t)
+        self.annotate(sample_start, 0, f"receiver overflow: {int(lost_samples)} samples "
+                      f"({int(lost_samples) / self.samp_rate * 1e3:.3f} ms) lost before this sample", **extra)
+        self._global["afar:overflows"] = self._global.get("afar:overflows", 0) + 1
+        if lost_samples > 0:
+            self._global["afar:lost_samples"] = self._global.get("afar:lost_samples", 0) + int(lost_samples)
+
     def write(self, samples) -> None:
         """Append complex samples (complex64/128 array; or int16 pairs for ci16_le, written as they are)."""
         a = np.asarray(samples)
