@@ -52,7 +52,7 @@ class _Relay(gr.basic_block):
         self.message_port_register_in(self._in)
         self.message_port_register_out(self._out)
         self.set_msg_handler(self._in, self._on_msg)
-        self.stats = {"readings": 0, "dropped_periods": 0, "bad_samples": 0}
+        self.stats = {"readings": 0, "dropped_periods": 0, "bad_samples": 0, "overflows": 0, "lost_samples": 0}
 
     def _on_msg(self, msg):
         if pmt.is_dict(msg) and pmt.dict_has_key(msg, self._key):
@@ -96,6 +96,13 @@ class RemoteSounder(gr.hier_block2):
     def dropped_periods(self) -> int:
         return int(self.meas_block.stats.get("dropped_periods", 0))
 
+    def overflows(self) -> int:
+        """Gaps the child's sounder saw in the stream (rx_time tags after lost samples)."""
+        return int(self.meas_block.stats.get("overflows", 0))
+
+    def lost_samples(self) -> int:
+        return int(self.meas_block.stats.get("lost_samples", 0))
+
     def close(self):
         if self.proc.poll() is None:
             self.proc.terminate()
@@ -134,7 +141,9 @@ class _Forward(gr.basic_block):
         s = self.sounder
         self.message_port_pub(self._p, to_pmt({STATS_KEY: True, "readings": int(s.readings()),
                                                "dropped_periods": int(s.dropped_periods()),
-                                               "bad_samples": int(s.bad_samples())}))
+                                               "bad_samples": int(s.bad_samples()),
+                                               "overflows": int(s.overflows()),
+                                               "lost_samples": int(s.lost_samples())}))
 
 
 def main(argv=None) -> int:

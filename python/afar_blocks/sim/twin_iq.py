@@ -227,13 +227,16 @@ class IqTwin:
         step = (kv[1] - kv[0]) if nk > 1 else float(m)
         pos = idx / step
         amp = np.interp(pos, np.arange(nk), amp_db)
-        # fast fading, one value per PN period of the mission clock
-        pidx = np.floor((v0 + idx) / self.L).astype(np.int64)
-        p_first, p_last = int(pidx[0]), int(pidx[-1])
+        # fast fading, one value per PN period of the mission clock (per sample: each period's value repeated
+        # over its samples, cheaper than a per-sample index)
+        p_first, p_last = v0 // self.L, (v0 + m - 1) // self.L
         pers = np.arange(p_first, p_last + 1)
         fade = self._fade_db(pers, lambda tt: np.interp(tt, tk, e), lambda tt: np.interp(tt, tk, n))
-        amp = amp + fade[pidx - p_first]
-        a = np.power(10.0, amp / 20.0).astype(np.float32)
+        edges = np.clip(pers * self.L - v0, 0, m)
+        counts = np.diff(np.append(edges, m))
+        per_sample = lambda v: np.repeat(v, counts)  # noqa: E731 - values per PN period -> per sample
+        # dB -> amplitude in float32 (exp, not a float64 power: a tenth of the cost; 1e-7 relative error)
+        a = np.exp((amp + per_sample(fade)).astype(np.float32) * np.float32(math.log(10.0) / 20.0))
         # pilot delayed by tau (linear interpolation of the 16x oversampled period)
         tau_s = np.interp(pos, np.arange(nk), tau)
         x = (v0 + idx) - tau_s
@@ -262,7 +265,7 @@ class IqTwin:
         inr_p = self._inr_db(pers)
         lin = np.zeros(m)
         if inr_p is not None and np.isfinite(inr_p).any():
-            lin += np.nan_to_num(10 ** (inr_p / 10), nan=0.0)[pidx - p_first]
+            lin += per_sample(np.nan_to_num(10 ** (inr_p / 10), nan=0.0))
         if self.bursts:
             tt = self.t0 + (v0 + idx) / self.fs
             for b0, b1, inr in self.bursts:
