@@ -108,6 +108,17 @@ class StallSink(gr.sync_block):
         return len(x)
 
 
+def _run_for(src, sink, seconds):
+    """src -> sink for ``seconds`` of wall time; the source's counters."""
+    tb = gr.top_block()
+    tb.connect(src, sink)
+    tb.start()
+    time.sleep(seconds)
+    tb.stop()
+    tb.wait()
+    return src.stats()
+
+
 def test_realtime_source_drops_when_its_consumer_stalls_and_tags_the_gap_as_uhd():
     """The pilot (no noise: every sample known) at 2 Msps on the wall clock into a consumer that stalls 0.6 s:
     the 0.1-s ring holds what it can, the rest is lost as one overflow, and the first sample delivered after it
@@ -115,16 +126,10 @@ def test_realtime_source_drops_when_its_consumer_stalls_and_tags_the_gap_as_uhd(
     missing between the two tags. The stall is wall time, so lost ~ (0.6 - 0.1 - GNU Radio's buffer) x 2e6; the
     bounds below are loose (the machine is shared) but a source that waited, instead of dropping, loses 0."""
     epoch = 1_700_000_000.375
-    tb = gr.top_block()
     src = afar_blocks.realtime_source(samp_rate=FS, kind="pn", ecn0_db=None, epoch=epoch, buffer_s=0.1,
                                       print_overflows=False)
     sink = StallSink(0.6, after=int(0.3 * FS))
-    tb.connect(src, sink)
-    tb.start()
-    time.sleep(1.6)
-    tb.stop()
-    tb.wait()
-    st = src.stats()
+    st = _run_for(src, sink, 1.6)
     assert st["overflows"] >= 1 and st["late_samples"] == 0
     assert 0.25 * FS < st["lost_samples"] < 0.6 * FS
     times = [(o, rx_time_of(v)) for o, k, v in sink.tags if k == "rx_time"]
@@ -144,15 +149,9 @@ def test_realtime_source_drops_when_its_consumer_stalls_and_tags_the_gap_as_uhd(
 
 def test_realtime_source_keeps_up_with_a_consumer_that_does():
     """The same source into a null sink for 1.5 s: nothing lost, one rx_time tag, ~3e6 samples."""
-    tb = gr.top_block()
     src = afar_blocks.realtime_source(samp_rate=FS, kind="noise", buffer_s=0.25, print_overflows=False)
     sink = StallSink(0.0, after=1 << 62)  # never stalls
-    tb.connect(src, sink)
-    tb.start()
-    time.sleep(1.5)
-    tb.stop()
-    tb.wait()
-    st = src.stats()
+    st = _run_for(src, sink, 1.5)
     assert st["lost_samples"] == 0 and st["overflows"] == 0 and st["late_samples"] == 0
     assert [k for _, k, _ in sink.tags] == ["rx_time", "rx_rate"]
     assert 0 <= st["delivered"] - sink.n <= 1 << 17  # at most what sat in GNU Radio's buffer at the stop
