@@ -64,6 +64,7 @@ class IqTwin:
         self.L = spec.period_samples
         self.pilot = np.ascontiguousarray(spec.period.real.astype(np.float32))  # BPSK: the pilot is real
         self.pilot_ext = np.concatenate([self.pilot, self.pilot[:1]])
+        self.pilot2 = np.concatenate([self.pilot, self.pilot, self.pilot[:1]])  # slices up to a period long
         k = pilot_constants(spec)
         self._amp_ref_db = -10 * math.log10(spec.samples_per_chip) - 10 * math.log10(k["sample_power"])
         rx = self.channel.params["receiver"]
@@ -223,10 +224,7 @@ class IqTwin:
         de, dn, dz = e - ch.rover[0], n - ch.rover[1], alt - ch.rover_h
         rr = (ve * de + vn * dn + vu * dz) / np.maximum(d3, 1e-6)
         freq = ch.draw.cfo_hz - rr / ch.wavelength
-        idx = np.arange(m, dtype=np.float64)
         step = (kv[1] - kv[0]) if nk > 1 else float(m)
-        pos = idx / step
-        amp = np.interp(pos, np.arange(nk), amp_db)
         # fast fading, one value per PN period of the mission clock (per sample: each period's value repeated
         # over its samples, cheaper than a per-sample index)
         p_first, p_last = v0 // self.L, (v0 + m - 1) // self.L
@@ -235,28 +233,31 @@ class IqTwin:
         edges = np.clip(pers * self.L - v0, 0, m)
         counts = np.diff(np.append(edges, m))
         per_sample = lambda v: np.repeat(v, counts)  # noqa: E731 - values per PN period -> per sample
-        # dB -> amplitude in float32 (exp, not a float64 power: a tenth of the cost; 1e-7 relative error)
-        a = np.exp((amp + per_sample(fade)).astype(np.float32) * np.float32(math.log(10.0) / 20.0))
-        # pilot delayed by tau (linear interpolation of the 16x oversampled period)
-        tau_s = np.interp(pos, np.arange(nk), tau)
-        x = (v0 + idx) - tau_s
-        i0 = np.floor(x)
-        mu = (x - i0).astype(np.float32)
-        i0 = np.mod(i0.astype(np.int64), self.L)
-        p = self.pilot_ext[i0] * (1 - mu) + self.pilot_ext[i0 + 1] * mu
-        sig = (a * p).astype(np.complex64)
-        # carrier: piecewise-constant frequency per knot interval, integrated
-        rot = np.empty(m, np.complex64)
+        # Per knot interval (KNOT samples, 2 ms): the pilot delayed by tau, at its amplitude, on its carrier.
+        # Delay and amplitude are taken constant over an interval (their midpoint values): in 2 ms the code
+        # phase moves by less than 0.01 sample (2 ppm of clock, 5 m/s) and the amplitude by far less than 0.01
+        # dB, so the delayed pilot is two contiguous slices of the period (no per-sample gather) and the carrier
+        # a short geometric series, piecewise constant in frequency, integrated.
+        sig = np.empty(m, np.complex64)
         ph = self.phase
+        P2, L = self.pilot2, self.L
         for j in range(nk - 1):
             lo, hi = int(round(j * step)), min(m, int(round((j + 1) * step)))
             if hi <= lo:
                 continue
+            k = hi - lo
+            x0 = (v0 + lo) - 0.5 * (tau[j] + tau[j + 1])
+            i0 = math.floor(x0)
+            mu = np.float32(x0 - i0)
+            s0 = i0 % L
+            gain = np.float32(10.0 ** (0.5 * (amp_db[j] + amp_db[j + 1]) / 20.0))
             w = 2 * math.pi * 0.5 * (freq[j] + freq[j + 1]) / self.fs
-            rot[lo:hi] = _geom(ph, w, hi - lo)
-            ph = (ph + w * (hi - lo)) % (2 * math.pi)
+            seg = P2[s0:s0 + k] * (gain * (1 - mu)) + P2[s0 + 1:s0 + 1 + k] * (gain * mu)
+            sig[lo:hi] = seg * _geom(ph, w, k)
+            ph = (ph + w * k) % (2 * math.pi)
         self.phase = ph
-        sig *= rot
+        # the fast fading (dB per PN period -> amplitude, float32 exp: 1e-7 relative error)
+        sig *= per_sample(np.exp(fade.astype(np.float32) * np.float32(math.log(10.0) / 20.0)))
         # noise, interference, clipper, offset
         s = np.float32(self.sigma / math.sqrt(2))
         noise = self.rng.standard_normal(2 * m, dtype=np.float32).view(np.complex64) * s
@@ -267,7 +268,7 @@ class IqTwin:
         if inr_p is not None and np.isfinite(inr_p).any():
             lin += per_sample(np.nan_to_num(10 ** (inr_p / 10), nan=0.0))
         if self.bursts:
-            tt = self.t0 + (v0 + idx) / self.fs
+            tt = self.t0 + (v0 + np.arange(m, dtype=np.float64)) / self.fs
             for b0, b1, inr in self.bursts:
                 if b1 <= tt[0] or b0 > tt[-1]:
                     continue
