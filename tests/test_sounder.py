@@ -24,7 +24,9 @@ from afar_blocks.pmtutil import from_pmt
 L = AFAR_PILOT.period_samples
 FS = AFAR_PILOT.samp_rate
 SPS = AFAR_PILOT.samples_per_chip
-ACQ_PERIODS = 6  # +-12 kHz in sub-ranges of 160 bins: the last one is searched in the 5th window
+# +-12 kHz in sub-ranges of 24 bins, one per window (what one core can afford at 10x real time): the last one
+# is searched in window 33, its candidate verified on the next
+ACQ_PERIODS = PnSounder().acq_sweep_periods + 2
 
 
 def pilot_power(spec=AFAR_PILOT, level=1.0, taps=(1.0,)):

@@ -125,7 +125,7 @@ class PnSounder:
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 160, max_misses: int = 4, track_cfo_hz: float = 100.0):
+                 acq_bins_per_period: int = 24, max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
         if not 0 <= max_cfo_hz < spec.samp_rate / 4:
@@ -141,12 +141,15 @@ class PnSounder:
         self.detect_threshold = 10.0 ** (detect_threshold_db / 10.0)
         self.acq_threshold = 10.0 ** (acq_threshold_db / 10.0)
         self.acq_strong = 10.0 ** (13.0 / 10.0)  # a peak this strong is not noise (1e-3 per search of 1e6 cells)
+        self.refine_threshold = 10.0 ** (12.0 / 10.0)  # the best cell of a window is refined at once above this
+        self.gate_threshold = 10.0 ** (8.0 / 10.0)  # a pending candidate's own cells, before its verification
         self.confirm_threshold_db = float(confirm_threshold_db)
         self.strong_threshold_db = float(strong_threshold_db)
         self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
+        self.track_radius = 2.0  # samples: how far the code phase may stray from its prediction while tracking
 
         L = self.L = spec.period_samples
         N = self.N = spec.chips
@@ -167,6 +170,7 @@ class PnSounder:
         self.band_idx = self.band_f % L  # positions in an L-point FFT
         self.Qc_band = np.conj(Q[self.band_idx]).astype(np.complex128)
         self.Qc_band64 = self.Qc_band.astype(np.complex64)
+        self._Q2_band = (np.abs(self.Qc_band) ** 2).astype(np.float32)
         self.omega = _TWO_PI * self.band_f / L  # rad per sample of lag
         # folding the band modulo the number of chips (for the 1 sample/chip correlation)
         fold = self.band_f % N
@@ -189,6 +193,7 @@ class PnSounder:
         self._pgram: dict = {}
         self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
         self._blk = L // nb
+        self._buf = np.empty(L, np.complex64)  # scratch for one window
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -219,6 +224,13 @@ class PnSounder:
     @property
     def period_samples(self) -> int:
         return self.L
+
+    @property
+    def acq_sweep_periods(self) -> int:
+        """Windows one sweep of the whole carrier range takes while acquiring (sub-ranges of
+        ``acq_bins_per_period`` hypotheses, one per window): a pilot is found within this many windows, plus
+        one for its verification."""
+        return len(self._subranges())
 
     def shift(self, samples: float) -> None:
         """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
@@ -260,7 +272,11 @@ class PnSounder:
         good = 1.0 - n_bad / self.L
         with np.errstate(all="ignore"):
             if self.track is not None:
-                res = self._track_step(x, self.track.cfo_hz, self._predict_delay(), 8.0, good)
+                # a fresh lock or a missed window: look +-8 samples around the prediction (a lattice first);
+                # otherwise the prediction (drift carried forward) is within a sample: Newton from it directly
+                tr = self.track
+                radius = 8.0 if (tr.misses or tr.n_fixes < 3) else self.track_radius
+                res = self._track_step(x, tr.cfo_hz, self._predict_delay(), radius, good)
                 if res["detected"]:
                     self._update_track(res)
                 else:
@@ -422,13 +438,17 @@ class PnSounder:
         # 1. residual carrier: the pilot wiped off at the predicted code phase, de-rotated by the predicted
         #    carrier block-wise (the in-block rotation is the same for every block: one matrix-vector product)
         w = -_TWO_PI * cfo_pred / fs
-        xq = x * np.roll(self.q, int(round(delay_pred)) % L)
+        sh = int(round(delay_pred)) % L
+        xq = self._buf  # x * roll(q, sh), without making the rolled template
+        np.multiply(x[sh:], self.q[:L - sh], out=xq[sh:])
+        np.multiply(x[:sh], self.q[L - sh:], out=xq[:sh])
         z = (xq.reshape(nb, blk) @ _geom(0.0, w, blk, np.complex64)).astype(np.complex128)
         z *= _geom(0.0, w * blk, nb)
         nu, _ = self._periodogram_cfo(z, self.track_cfo_hz)
         cfo = cfo_pred + nu
         # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
-        X = sfft.fft(x * _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), workers=1)
+        np.multiply(x, _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), out=xq)
+        X = sfft.fft(xq, workers=1)
         R = X[self.band_idx].astype(np.complex128) * self.Qc_band
         return self._measure(R, delay_pred, radius, good, cfo)
 
@@ -488,15 +508,19 @@ class PnSounder:
                 left -= H
         return out
 
-    def _search(self, X: np.ndarray, lo: int, hi: int):
-        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid). Per hypothesis: the
-        peak over the mean correlation power of its lags, and the lag of that peak (samples)."""
-        L, W, M, bh = self.L, self.W, self.M, self.bh
+    def _search_power(self, X: np.ndarray, lo: int, hi: int) -> np.ndarray:
+        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid), each row over its mean
+        over the lags (H x M, float32). The mean comes from Parseval (sum over the lags of |r|^2 = sum over the
+        band of |X Q*|^2 / M), so each row costs one M-point inverse FFT and one pass for |r|^2."""
+        W, M, bh = self.W, self.M, self.bh
         H = hi - lo + 1
-        idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % L
-        view = np.lib.stride_tricks.sliding_window_view(X[idx], W)[:H]
-        ratios = np.empty(H)
-        lags = np.empty(H)
+        idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % self.L
+        Xs = X[idx]
+        view = np.lib.stride_tricks.sliding_window_view(Xs, W)[:H]
+        ax2 = Xs.real ** 2 + Xs.imag ** 2
+        energy = np.correlate(ax2, self._Q2_band, "valid")  # sum over the band of |X Q*|^2, per row
+        scale = ((float(M) * M) / np.maximum(energy, 1e-30)).astype(np.float32)
+        out = np.empty((H, M), np.float32)
         chunk = 32
         B = np.empty((min(chunk, H), M), dtype=np.complex64)
         for s in range(0, H, chunk):
@@ -506,15 +530,41 @@ class PnSounder:
             Bv[:, bh + 1:M - bh] = 0
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
-            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)
-            p = F.real ** 2
+            F = sfft.ifft(Bv, axis=1, workers=1)  # (overwrite_x is slower here)
+            p = out[s:s + n]
+            np.multiply(F.real, F.real, out=p)
             p += F.imag ** 2
-            am = np.argmax(p, axis=1)
-            ratios[s:s + n] = p[np.arange(n), am] * M / np.maximum(p.sum(axis=1), 1e-30)
-            lags[s:s + n] = am * self.acq_lag_step
-        return ratios, lags
+            p *= scale[s:s + n, None]
+        return out
 
-    def _locked(self, res: dict, ratio: float) -> dict:
+    def _search(self, X: np.ndarray, lo: int, hi: int):
+        """Per hypothesis lo..hi: the peak over the mean correlation power of its lags, and the lag of that peak
+        (samples)."""
+        p = self._search_power(X, lo, hi)
+        am = np.argmax(p, axis=1)
+        return p[np.arange(p.shape[0]), am].astype(np.float64), am * self.acq_lag_step
+
+    def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
+        """A candidate of the previous window, looked at on this one before the full verification: its own
+        cells only (the nearest carrier bin and its two neighbours, lags within +-2 grid steps, which holds the
+        code phase drift of 20 ppm many times over), at least ``gate_threshold`` over the mean. On noise a
+        window's 45 cells (3 candidates) pass 8 dB about once in 12 windows, so the full step runs rarely;
+        a candidate that is a pilot at the acquisition threshold passes almost always."""
+        d0 = int(round(cfo / self.df))
+        p = self._search_power(X, d0 - 1, d0 + 1)
+        m0 = int(round(tau / self.acq_lag_step))
+        cols = (m0 + np.arange(-2, 3)) % self.M
+        return bool(p[:, cols].max() >= self.gate_threshold)
+
+    def _locked(self, x: np.ndarray, res: dict, good: float, ratio: float) -> dict:
+        # A candidate refined from a cell a few bins off (a strong pilot's leakage into the next sub-range) may
+        # stop short of the carrier (its periodogram spans +-track_cfo_hz): refine again from where it stopped,
+        # so that the first reading of a lock is as good as the ones that follow.
+        for _ in range(2):
+            res2 = self._track_step(x, res["cfo_hz"], res["delay"], self.track_radius, good)
+            if not res2["detected"] or res2["stat_db"] < res["stat_db"] + 0.1:
+                break
+            res = res2
         self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
         self.track.n_fixes = 1
         self.last_cfo_hz = res["cfo_hz"]
@@ -525,12 +575,14 @@ class PnSounder:
 
     def _acquire(self, x: np.ndarray, good: float) -> dict:
         # candidates of the previous window, verified on this one
+        X = sfft.fft(x, workers=1)
         pending, self._pending = self._pending, []
         for cfo, tau in pending:
+            if not self._gate(X, cfo, tau):
+                continue
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
-                return self._locked(res, 0.0)
-        X = sfft.fft(x, workers=1)
+                return self._locked(x, res, good, 0.0)
         if not self._acq_queue:
             self._acq_queue = self._subranges()
             self._acq_pos_i = 0
@@ -544,7 +596,7 @@ class PnSounder:
         # a strong peak at the edge of the sub-range may be the Doppler sidelobe of a pilot next door: look there
         for _ in range(n):
             j = int(np.argmax(r))
-            if r[j] < self.acq_strong:
+            if r[j] < self.refine_threshold:
                 break
             d = lo + j
             if d - lo <= 1 and lo > -self.max_bin:
@@ -573,15 +625,16 @@ class PnSounder:
             if ratios[k] < self.acq_threshold or len(picked) >= self.acq_candidates:
                 break
             d, tau = int(bins[k]), float(lags[k])
-            if any(abs(d - d2) <= 1 and abs(_wrap(tau - t2, self.L)) <= 2 * self.acq_lag_step for d2, t2 in picked):
+            if any(abs(d - d2) <= 1 and abs(_wrap(tau - t2, self.L)) <= 2 * self.acq_lag_step for d2, t2, _ in picked):
                 continue
-            picked.append((d, tau))
+            picked.append((d, tau, float(ratios[k])))
         self._pending = []
-        for n_c, (d, tau) in enumerate(picked):
-            if n_c == 0:
+        for n_c, (d, tau, ratio) in enumerate(picked):
+            if n_c == 0 and ratio >= self.refine_threshold:
+                # strong enough to be worth refining now (noise gets here about once in 40 windows)
                 res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
                 if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
-                    return self._locked(res, best)
+                    return self._locked(x, res, good, best)
                 self._pending.append((res["cfo_hz"], res["delay"]))
             else:
                 self._pending.append((d * self.df, tau))
