@@ -1,30 +1,54 @@
 #!/usr/bin/env python3
-"""PN sounder throughput and robustness, side by side with a reference chain built from GNU Radio's native
-blocks the way AERPAW's receiver was.
+"""PN sounder throughput, latency and robustness per regime, side by side with a reference chain built from GNU
+Radio's native blocks the way AERPAW's receiver was.
 
-    .venv/bin/python bench/bench_sounder.py [--out out/bench] [--periods 150] [--cpu N]
+    .venv/bin/python bench/bench_sounder.py [--out out/bench] [--periods 100] [--cpu N] [--mc] [--quick]
 
-The whole process is pinned to one core (sched_setaffinity; GNU Radio's threads inherit it), so both chains
-run on one core. Input: the AFAR pilot (2 Msps) through channels.channel_model at Ec/N0 10 dB, 1 kHz carrier
-offset, 2 ppm clock offset, held in memory and played by a vector source.
+The whole process is pinned to one core (sched_setaffinity; GNU Radio's threads inherit it), so every chain
+runs on one core. Inputs: the AFAR pilot (2 Msps) through channels.channel_model, held in memory and played by
+a vector source, one signal per regime:
 
-1. Throughput (Msps; best of 3 runs, the machine is shared):
-   - ours: vector source -> afar_blocks.pn_sounder -> null sinks (a whole GNU Radio flowgraph), and the core
-     alone (core.sounder.PnSounder on the array), locked, and on noise only (acquiring every period);
+    noise           pilot absent (white noise): searching, every window
+    acquisition     Ec/N0 -21 dB (the acquisition limit), carrier -11.9 kHz (searched last): the windows
+                    before the lock, pilot present
+    locked -25 dB   6 windows at -10 dB to lock, then -25 dB (held, not acquirable): the locked windows
+    locked -10/+10/+30 dB   carrier 1 kHz, 2 ppm
+    cfo +-12 kHz    +11.9 kHz and -11.9 kHz, 10 dB, 2 ppm (acquired at the end of the sweep)
+    20 ppm          10 dB, 5 kHz, 20 ppm sample clock offset
+
+1. Throughput per regime (Msps), each the best of 3 runs (the machine is shared), as thread CPU time of the
+   working thread AND wall time:
+   - ours, core: core.sounder.PnSounder, window by window; each window's time (time.thread_time and
+     time.perf_counter, best of the 3 runs per window) is counted in the regime its state says (locked or
+     searching), so a "locked" figure holds only locked windows and "acquisition" only searching ones;
+   - ours, flowgraph: vector source -> afar_blocks.pn_sounder -> null sinks, the whole regime signal
+     (acquisition included), process CPU time (all threads: they share the one core) and wall time;
    - reference: vector source -> digital.fll_band_edge_cc (16 sps, 0.99, 45 taps) -> RRC fir_filter_ccf (unit
      gain, 161 taps) -> keep_one_in_n(16) -> digital.costas_loop_cc (order 2) -> stream_to_vector(4095) ->
      fft_vcc -> multiply_const_vcc(conj FFT of the chips) -> fft_vcc (inverse) -> complex_to_mag_squared ->
-     argmax_fs (the peak search) -> null sinks.
-   The ratio ours / reference is printed. cProfile says what dominates our core.
-2. Robustness: both chains on the same signals (60 periods each) over carrier offset, clock offset and
-   Ec/N0. A period "reads the pilot" when its power_db is as close to the clean pilot's as a perfectly locked
+     argmax_fs -> null sinks, on the same signal, the same two clocks.
+   Ratios ours / reference are per regime, CPU time over CPU time, same run. x real time = Msps / 2.
+2. What dominates the core's profile per regime (cProfile, own time, the top three).
+3. Latency per regime, from the last sample of a PN period entering pn_sounder to its meas message leaving it,
+   in a real flowgraph at the real rate: vector source -> throttle (2 Msps, at most 2040 samples per call, as
+   UHD hands over packets) -> probe -> pn_sounder -> meas -> stamp. The probe is a pass-through block that
+   notes (stream offset, time.perf_counter()) just before it hands each chunk on; the stamp block notes
+   perf_counter when each meas message arrives. A meas message's t gives its window, the window's last sample
+   the chunk that carried it: latency = arrival - hand-over of that chunk. p50 / p99 per regime.
+4. Acquisition latency per regime: windows from the start of the signal (pilot onset) to the first calibrated
+   reading (carrier within 50 Hz), from the core runs.
+5. (--mc) Monte Carlo: pure-noise windows (calibrated readings are false locks) and -21 dB pilots (share
+   acquired within the first sweep).
+6. Robustness: both chains on the same signals (60 periods each) over carrier offset, clock offset and Ec/N0.
+   A period "reads the pilot" when its power_db is as close to the clean pilot's as a perfectly locked
    receiver's would be (1 dB, or 3 sigma of AERPAW's power estimator at that Ec/N0: it sums three noisy lags);
    both chains use a unit-gain RRC, so the clean value is the same, 20 log10(4093 * 0.6) = 67.8 dB. The table
    gives the share of such periods after the first 20 (so that the reference's loops have settled) and the lock
    time (the first period of 10 good ones in a row). Below -15 dB this power test stops telling a locked reading
-   from a noise peak (tests/test_sounder.py shows ours locked at -20 dB by its detection and carrier instead). The reference's loops are tuned for it (FLL 2pi/8000, Costas 2pi/400, best found at 10 dB);
-   with GNU Radio's example bandwidths (2pi/100) it fails even at 10 dB, shown as a row too. Ours has nothing
-   to tune.
+   from a noise peak (tests/test_sounder.py shows ours locked at -20 dB by its detection and carrier instead).
+   The reference's loops are tuned for it (FLL 2pi/8000, Costas 2pi/400, best found at 10 dB); with GNU
+   Radio's example bandwidths (2pi/100) it fails even at 10 dB, shown as a row too. Ours has nothing to tune.
+   Signals with a carrier past +-2 kHz need a sweep to acquire: their first 40 periods are skipped here.
 
 Writes out/bench/sounder.json.
 """
@@ -45,6 +69,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "python"))
 
+import pmt  # noqa: E402
 from gnuradio import analog, blocks, channels, digital, fft as grfft, filter as grfilter, gr  # noqa: E402
 
 import afar_blocks  # noqa: E402
@@ -56,6 +81,7 @@ L, N, FS, SPS = P.period_samples, P.chips, P.samp_rate, P.samples_per_chip
 CLEAN_POWER_DB = 20 * math.log10(4093 * P.amplitude)
 TUNED = (2 * math.pi / 8000, 2 * math.pi / 400)
 EXAMPLE = (2 * math.pi / 100, 2 * math.pi / 100)
+SWEEP = PnSounder().acq_sweep_periods
 
 
 def make_signal(n_periods, snr_db=10.0, cfo_hz=1000.0, ppm=0.0, seed=1, delay=3):
@@ -74,7 +100,15 @@ def make_signal(n_periods, snr_db=10.0, cfo_hz=1000.0, ppm=0.0, seed=1, delay=3)
     return np.array(snk.data(), np.complex64)
 
 
+def _timed_run(tb):
+    w0, c0 = time.perf_counter(), time.process_time()
+    tb.run()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
 def ours_flowgraph(x, collect=False):
+    """(wall s, process CPU s) of vector source -> pn_sounder -> null sinks; with collect also the power stream
+    and the meas messages."""
     tb = gr.top_block()
     snd = afar_blocks.pn_sounder()
     tb.connect(blocks.vector_source_c(x, False), snd)
@@ -83,9 +117,7 @@ def ours_flowgraph(x, collect=False):
     tb.connect((snd, 1), blocks.null_sink(gr.sizeof_float))
     dbg = blocks.message_debug()
     tb.msg_connect(snd, "meas", dbg, "store")
-    t0 = time.perf_counter()
-    tb.run()
-    dt = time.perf_counter() - t0
+    dt = _timed_run(tb)
     if not collect:
         return dt
     from afar_blocks.pmtutil import from_pmt
@@ -115,9 +147,7 @@ def reference_flowgraph(x, loops=TUNED, collect=False):
     if collect:
         vs = blocks.vector_sink_c(N)
         tb.connect(f2, vs)
-    t0 = time.perf_counter()
-    tb.run()
-    dt = time.perf_counter() - t0
+    dt = _timed_run(tb)
     if not collect:
         return dt
     c = np.array(vs.data()).reshape(-1, N)
@@ -130,9 +160,9 @@ def reference_flowgraph(x, loops=TUNED, collect=False):
 
 
 def best_of(fn, n=3):
-    return min(fn() for _ in range(n))
-
-
+    """Best (wall, cpu) over n runs, each clock on its own."""
+    runs = [fn() for _ in range(n)]
+    return min(r[0] for r in runs), min(r[1] for r in runs)
 def power_tolerance_db(ecn0_db):
     """How far AERPAW's power reading strays on its own for a perfectly locked receiver: the three summed lags
     carry noise of variance 3 N sigma^2 on an amplitude (N - 2) A, with Ec/N0 = A^2 / sigma^2 per chip; 3 sigma
@@ -154,92 +184,257 @@ def first_good(ok, run=10):
     return int(ok.size)
 
 
+
+
+# ---------------------------------------------------------------- regimes
+def regime_signals(n):
+    """name -> (signal, true carrier or None, the core state whose windows count: 'search' or 'locked')."""
+    pre = make_signal(6, snr_db=-10.0, cfo_hz=1000.0, seed=21)
+    return {
+        "noise": (make_signal(n, snr_db=None, seed=3), None, "search"),
+        "acquisition -21 dB": (make_signal(SWEEP + 4, snr_db=-21.0, cfo_hz=-11900.0, ppm=2.0, seed=5, delay=777),
+                               -11900.0, "search"),
+        "locked -25 dB": (np.concatenate([pre, make_signal(n, snr_db=-25.0, cfo_hz=1000.0, seed=22)]), 1000.0,
+                          "locked"),
+        "locked -10 dB": (make_signal(n, snr_db=-10.0, cfo_hz=1000.0, ppm=2.0, seed=6), 1000.0, "locked"),
+        "locked +10 dB": (make_signal(n, snr_db=10.0, cfo_hz=1000.0, ppm=2.0, seed=7), 1000.0, "locked"),
+        "locked +30 dB": (make_signal(n, snr_db=30.0, cfo_hz=1000.0, ppm=2.0, seed=8), 1000.0, "locked"),
+        "cfo +11.9 kHz": (make_signal(n + SWEEP, snr_db=10.0, cfo_hz=11900.0, ppm=2.0, seed=9), 11900.0, "locked"),
+        "cfo -11.9 kHz": (make_signal(n + SWEEP, snr_db=10.0, cfo_hz=-11900.0, ppm=2.0, seed=10), -11900.0,
+                          "locked"),
+        "20 ppm": (make_signal(n, snr_db=10.0, cfo_hz=5000.0, ppm=20.0, seed=11), 5000.0, "locked"),
+    }
+
+
+def core_windows(x, cfo_true, runs=3):
+    """Per window: best thread-CPU and wall seconds over the runs, the state before it (True: locked), and the
+    first calibrated reading with the right carrier (acquisition latency, windows)."""
+    nw = x.size // L
+    cpu = np.full(nw, np.inf)
+    wall = np.full(nw, np.inf)
+    locked = np.zeros(nw, bool)
+    first = None
+    for _ in range(runs):
+        s = PnSounder()
+        for k in range(nw):
+            w = x[k * L:(k + 1) * L]
+            locked[k] = s.locked
+            w0, c0 = time.perf_counter(), time.thread_time()
+            r = s.process_period(w, k)
+            c1, w1 = time.thread_time(), time.perf_counter()
+            cpu[k] = min(cpu[k], c1 - c0)
+            wall[k] = min(wall[k], w1 - w0)
+            if first is None and cfo_true is not None and r is not None and abs(r["cfo_hz"] - cfo_true) < 50.0:
+                first = k
+    return cpu, wall, locked, first
+
+
+def core_profile(x, mask):
+    """Top three own-time functions of the core over the windows in mask."""
+    s = PnSounder()
+    pr = cProfile.Profile()
+    for k in range(x.size // L):
+        if mask[k]:
+            pr.enable()
+        s.process_period(x[k * L:(k + 1) * L], k)
+        pr.disable()
+    st = pstats.Stats(pr)
+    total = sum(v[2] for v in st.stats.values()) or 1.0
+    rows = sorted(((v[2], f"{Path(k[0]).name}:{k[2]}") for k, v in st.stats.items()), reverse=True)[:3]
+    names = {"{built-in method scipy.fft._pocketfft.pypocketfft.c2c}": "FFTs (pocketfft)"}
+    return [{"function": names.get(n, n.replace("~:0:", "")), "share": round(t / total, 3)} for t, n in rows]
+
+
+class LatencyProbe(gr.sync_block):
+    """Pass-through that notes (stream offset after the chunk, perf_counter) just before handing each chunk on."""
+
+    def __init__(self):
+        gr.sync_block.__init__(self, name="afar_latency_probe", in_sig=[np.complex64], out_sig=[np.complex64])
+        self.ends, self.times = [], []
+
+    def work(self, input_items, output_items):
+        n = len(input_items[0])
+        output_items[0][:n] = input_items[0]
+        self.ends.append(self.nitems_written(0) + n)
+        self.times.append(time.perf_counter())
+        return n
+
+
+class MeasStamp(gr.basic_block):
+    """Notes perf_counter and t of each meas message as it arrives."""
+
+    def __init__(self):
+        gr.basic_block.__init__(self, name="afar_meas_stamp", in_sig=[], out_sig=[])
+        self.got = []
+        self.message_port_register_in(pmt.intern("in"))
+        self.set_msg_handler(pmt.intern("in"), self.handle)
+
+    def handle(self, msg):
+        self.got.append((time.perf_counter(), pmt.to_double(pmt.dict_ref(msg, pmt.intern("t"), pmt.from_double(-1)))))
+
+
+def latency(x):
+    """Latency (s) of each meas message at the real rate (see the module documentation)."""
+    tb = gr.top_block()
+    src = blocks.vector_source_c(x, False)
+    thr = blocks.throttle(gr.sizeof_gr_complex, FS, True)
+    thr.set_max_noutput_items(2040)
+    probe, stamp = LatencyProbe(), MeasStamp()
+    snd = afar_blocks.pn_sounder()
+    tb.connect(src, thr, probe, snd)
+    tb.connect((snd, 0), blocks.null_sink(gr.sizeof_float))
+    tb.connect((snd, 1), blocks.null_sink(gr.sizeof_float))
+    tb.msg_connect(snd, "meas", stamp, "in")
+    tb.run()
+    time.sleep(0.05)  # the last messages
+    ends, times = np.array(probe.ends), np.array(probe.times)
+    lat = []
+    for arrival, t in stamp.got:
+        k = int(round((t * FS - L / 2) / L))  # t = (k L + L/2) / fs (start_time 0, no rx_time tags)
+        last = (k + 1) * L - 1
+        j = int(np.searchsorted(ends, last, side="right"))  # first chunk whose end is past the last sample
+        if j < ends.size:
+            lat.append(arrival - times[j])
+    return np.array(lat)
+
+
+def monte_carlo(n_noise, trials):
+    rng = np.random.default_rng(77)
+    s = PnSounder()
+    false = 0
+    for k in range(n_noise):
+        r = s.process_period((0.3 * (rng.standard_normal(L) + 1j * rng.standard_normal(L))).astype(np.complex64), k)
+        false += r is not None and not math.isnan(r["snr_db"])
+    nv = math.sqrt(float(np.mean(np.abs(P.period) ** 2)) * SPS / 10 ** (-21.0 / 10))
+    found = 0
+    n = np.arange(3 * L)
+    for t in range(trials):
+        cfo = float(rng.uniform(-200.0, 200.0))
+        x = P.period[(n + int(rng.integers(0, L))) % L] * np.exp(2j * np.pi * cfo / FS * n + 1j * rng.uniform(0, 6.3))
+        x = (x + nv * (rng.standard_normal(x.size) + 1j * rng.standard_normal(x.size)) / math.sqrt(2)).astype(np.complex64)
+        s = PnSounder()
+        ok = False
+        for k in range(3):
+            r = s.process_period(x[k * L:(k + 1) * L], k)
+            ok = ok or (r is not None and abs(r["cfo_hz"] - cfo) < 50.0)
+        found += ok
+    # a zero count of false locks: the 95 % upper bound of the rate is 3 / n (the "rule of three")
+    return {"noise_windows": n_noise, "false_locks": false,
+            "false_lock_rate_95pct_upper": (3.0 if false == 0 else false + 2 * math.sqrt(false)) / n_noise,
+            "acq_minus21db_trials": trials, "acq_minus21db_found_in_first_sweep": found}
+
+
+def pct(a, q):
+    return float(np.percentile(a, q)) if len(a) else math.nan
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(REPO / "out" / "bench"))
-    ap.add_argument("--periods", type=int, default=150, help="periods for the throughput runs")
+    ap.add_argument("--periods", type=int, default=100, help="periods per regime signal")
     ap.add_argument("--cpu", type=int, default=None, help="core to pin to (default: the last one allowed)")
+    ap.add_argument("--mc", action="store_true", help="also the Monte Carlo (false locks on noise, -21 dB acquisition)")
+    ap.add_argument("--mc-noise", type=int, default=3000, help="noise windows for --mc")
+    ap.add_argument("--quick", action="store_true", help="30 periods, no robustness table (a smoke run)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.periods = 30
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
     gr.logging().set_default_level(gr.log_levels.err)  # stream_to_vector(4095)'s buffer alignment notes
-    print(f"bench_sounder: pinned to core {cpu}; GNU Radio {gr.version()}")
+    print(f"bench_sounder: pinned to core {cpu}; GNU Radio {gr.version()}; load {os.getloadavg()[0]:.1f}; "
+          f"a cold sweep of +-12 kHz takes {SWEEP} windows")
 
-    # ---------------------------------------------------------------- throughput
-    x = make_signal(args.periods, snr_db=10.0, cfo_hz=1000.0, ppm=2.0)
-    noise = make_signal(40, snr_db=None)
-    msps = lambda n, dt: n / dt / 1e6  # noqa: E731
-    t_ours = best_of(lambda: ours_flowgraph(x))
-    t_ref = best_of(lambda: reference_flowgraph(x))
+    # ---------------------------------------------------------------- throughput, profile, latency per regime
+    sigs = regime_signals(args.periods)
+    msps = lambda n, dt: n / dt / 1e6 if dt > 0 else math.inf  # noqa: E731
+    rows = []
+    print("\nPer regime, one core; Msps as thread/process CPU time (wall time in brackets); ratio = CPU over CPU:")
+    print(f"  {'regime':20} {'core':>13} {'flowgraph':>13} {'reference':>13} {'core/ref':>8} {'fg/ref':>6} "
+          f"{'x RT':>5} {'lat p50/p99 ms':>14} {'acq':>4}  profile")
+    for name, (x, cfo, state) in sigs.items():
+        c_cpu, c_wall, locked, first = core_windows(x, cfo)
+        mask = locked if state == "locked" else ~locked
+        if cfo is not None and state == "search":
+            mask &= np.arange(mask.size) < (first if first is not None else mask.size)
+        ns = int(mask.sum()) * L
+        fg = best_of(lambda: ours_flowgraph(x))
+        ref = best_of(lambda: reference_flowgraph(x))
+        lat = latency(x[: min(x.size // L, 60) * L])
+        prof = core_profile(x, mask)
+        row = {"regime": name, "windows": int(x.size // L), "windows_counted": int(mask.sum()),
+               "core_msps_cpu": msps(ns, c_cpu[mask].sum()), "core_msps_wall": msps(ns, c_wall[mask].sum()),
+               "core_ms_per_window_p99_cpu": 1e3 * pct(c_cpu[mask], 99),
+               "flowgraph_msps_cpu": msps(x.size, fg[1]), "flowgraph_msps_wall": msps(x.size, fg[0]),
+               "reference_msps_cpu": msps(x.size, ref[1]), "reference_msps_wall": msps(x.size, ref[0]),
+               "latency_ms_p50": 1e3 * pct(lat, 50), "latency_ms_p99": 1e3 * pct(lat, 99),
+               "latency_messages": int(lat.size), "acquisition_windows": first, "profile": prof}
+        row["ratio_core_over_reference"] = row["core_msps_cpu"] / row["reference_msps_cpu"]
+        row["ratio_flowgraph_over_reference"] = row["flowgraph_msps_cpu"] / row["reference_msps_cpu"]
+        row["x_real_time_core"] = row["core_msps_cpu"] / (FS / 1e6)
+        row["x_real_time_flowgraph"] = row["flowgraph_msps_cpu"] / (FS / 1e6)
+        rows.append(row)
+        top = ", ".join(f"{p['function']} {100 * p['share']:.0f} %" for p in prof)
+        print(f"  {name:20} {row['core_msps_cpu']:5.1f} ({row['core_msps_wall']:5.1f}) "
+              f"{row['flowgraph_msps_cpu']:5.1f} ({row['flowgraph_msps_wall']:5.1f}) "
+              f"{row['reference_msps_cpu']:5.1f} ({row['reference_msps_wall']:5.1f}) "
+              f"{row['ratio_core_over_reference']:7.1f}x {row['ratio_flowgraph_over_reference']:5.1f}x "
+              f"{row['x_real_time_core']:5.1f} {row['latency_ms_p50']:6.1f}/{row['latency_ms_p99']:6.1f} "
+              f"{'-' if first is None else first:>4}  {top}", flush=True)
+    worst = min(rows, key=lambda r: r["core_msps_cpu"])
+    print(f"  worst regime for the core: {worst['regime']} {worst['core_msps_cpu']:.1f} Msps CPU "
+          f"({worst['x_real_time_core']:.1f}x real time, {worst['ratio_core_over_reference']:.1f}x the reference)")
 
-    def core_run(sig):
-        s = PnSounder()
-        t0 = time.perf_counter()
-        s.process(sig)
-        return time.perf_counter() - t0
-    t_core = best_of(lambda: core_run(x))
-    t_noise = best_of(lambda: core_run(noise))
-    thr = {"ours_flowgraph_msps": msps(x.size, t_ours), "ours_core_msps": msps(x.size, t_core),
-           "ours_core_noise_only_msps": msps(noise.size, t_noise), "reference_msps": msps(x.size, t_ref)}
-    thr["ratio_ours_over_reference"] = thr["ours_flowgraph_msps"] / thr["reference_msps"]
-    thr["ours_x_real_time"] = thr["ours_flowgraph_msps"] / (FS / 1e6)
-    print("\nThroughput on one core, AFAR settings (2 Msps, 65520-sample periods), best of 3:")
-    print(f"  ours, pn_sounder flowgraph    {thr['ours_flowgraph_msps']:7.1f} Msps  ({thr['ours_x_real_time']:.1f}x real time)")
-    print(f"  ours, core alone              {thr['ours_core_msps']:7.1f} Msps")
-    print(f"  ours, core, noise only        {thr['ours_core_noise_only_msps']:7.1f} Msps  (acquiring every period)")
-    print(f"  reference (FLL/RRC/Costas/FFT){thr['reference_msps']:7.1f} Msps")
-    print(f"  ratio ours / reference        {thr['ratio_ours_over_reference']:7.2f}x")
+    res = {"cpu": cpu, "gnuradio": gr.version(), "periods": args.periods, "sweep_windows": SWEEP,
+           "regimes": rows, "clean_power_db": CLEAN_POWER_DB,
+           "reference_loops": {"fll_bw": TUNED[0], "costas_bw": TUNED[1]}}
 
-    # ---------------------------------------------------------------- profile
-    s = PnSounder()
-    pr = cProfile.Profile()
-    pr.enable()
-    s.process(x)
-    pr.disable()
-    st = pstats.Stats(pr)
-    total = sum(v[2] for v in st.stats.values())
-    rows = sorted(((v[2], f"{Path(k[0]).name}:{k[2]}") for k, v in st.stats.items()), reverse=True)[:8]
-    prof = [{"function": name, "share": t / total} for t, name in rows]
-    print("\nWhere our core spends its time (cProfile, own time):")
-    for r in prof:
-        print(f"  {100 * r['share']:5.1f} %  {r['function']}")
+    if args.mc:
+        mc = monte_carlo(args.mc_noise, 40)
+        res["monte_carlo"] = mc
+        print(f"\nMonte Carlo: {mc['false_locks']} false locks in {mc['noise_windows']} noise windows "
+              f"(rate < {mc['false_lock_rate_95pct_upper']:.1e} at 95 %); -21 dB pilots found in the first sweep: "
+              f"{mc['acq_minus21db_found_in_first_sweep']} / {mc['acq_minus21db_trials']}")
 
-    # ---------------------------------------------------------------- robustness
+    if not args.quick:
+        res["robustness"] = robustness()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sounder.json").write_text(json.dumps(res, indent=2) + "\n")
+    print(f"\nwrote {out / 'sounder.json'}")
+    return 0
+
+
+def robustness():
     conds = [(10.0, 1000.0, 0.0), (10.0, 10000.0, 20.0), (10.0, -12000.0, -20.0), (0.0, 10000.0, 20.0),
              (-5.0, 1000.0, 0.0), (-10.0, 1000.0, 0.0), (-15.0, 5000.0, 20.0)]
+    n, skip = 100, 60
     table = []
-    print("\nReads the pilot: share of periods 20..59 whose power_db is within the locked-receiver tolerance of the clean"
-          "\nvalue (1 dB, or 3 sigma of AERPAW's power estimator at that Ec/N0), and the lock time (first of 10 good in a row);"
-          "\nfor ours also the share with the pilot detected (calibrated readings) and the worst carrier error:")
+    print(f"\nReads the pilot: share of periods {skip}..{n - 1} whose power_db is within the locked-receiver tolerance of"
+          "\nthe clean value (1 dB, or 3 sigma of AERPAW's power estimator at that Ec/N0), and the lock time (first of 10"
+          "\ngood in a row); for ours also the share with the pilot detected (calibrated readings) and the worst carrier"
+          "\nerror:")
     print(f"  {'Ec/N0':>6} {'CFO':>7} {'ppm':>5} {'tol':>4} | {'ours':>5} {'from':>4} {'detect':>6} {'cfo err':>8} | "
           f"{'ref':>5} {'from':>4} | {'ref, example loops':>18}")
     for snr, cfo, ppm in conds:
-        sig = make_signal(60, snr_db=snr, cfo_hz=cfo, ppm=ppm, seed=int(abs(cfo)) % 97 + 1)
+        sig = make_signal(n, snr_db=snr, cfo_hz=cfo, ppm=ppm, seed=int(abs(cfo)) % 97 + 1)
         _, pw, meas = ours_flowgraph(sig, collect=True)
         _, rp = reference_flowgraph(sig, collect=True)
         _, rp_ex = reference_flowgraph(sig, EXAMPLE, collect=True)
         ok, rok, rok_ex = reads_pilot(pw, snr), reads_pilot(rp, snr), reads_pilot(rp_ex, snr)
-        cf = np.array([m["cfo_hz"] for m in meas[20:]])
+        cf = np.array([m["cfo_hz"] for m in meas[skip:]])
         det = np.isfinite(cf)
         cf_err = float(np.max(np.abs(cf[det] - cfo))) if det.any() else math.nan
         row = {"ecn0_db": snr, "cfo_hz": cfo, "clock_ppm": ppm, "power_tolerance_db": power_tolerance_db(snr),
-               "ours_share": float(ok[20:].mean()), "ours_first_good": first_good(ok),
+               "ours_share": float(ok[skip:].mean()), "ours_first_good": first_good(ok),
                "ours_detected_share": float(det.mean()), "ours_cfo_max_err_hz": cf_err,
-               "ref_share": float(rok[20:].mean()), "ref_first_good": first_good(rok),
-               "ref_example_loops_share": float(rok_ex[20:].mean())}
+               "ref_share": float(rok[skip:].mean()), "ref_first_good": first_good(rok),
+               "ref_example_loops_share": float(rok_ex[skip:].mean())}
         table.append(row)
         print(f"  {snr:6.0f} {cfo:7.0f} {ppm:5.0f} {row['power_tolerance_db']:4.1f} | {row['ours_share']:5.2f} "
               f"{row['ours_first_good']:4d} {row['ours_detected_share']:6.2f} {cf_err:8.2f} | {row['ref_share']:5.2f} "
-              f"{row['ref_first_good']:4d} | {row['ref_example_loops_share']:18.2f}")
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = {"cpu": cpu, "gnuradio": gr.version(), "periods": args.periods, "throughput": thr, "profile": prof,
-           "robustness": table, "clean_power_db": CLEAN_POWER_DB,
-           "reference_loops": {"fll_bw": TUNED[0], "costas_bw": TUNED[1]}}
-    (out / "sounder.json").write_text(json.dumps(res, indent=2) + "\n")
-    print(f"\nwrote {out / 'sounder.json'}")
-    return 0
+              f"{row['ref_first_good']:4d} | {row['ref_example_loops_share']:18.2f}", flush=True)
+    return table
 
 
 if __name__ == "__main__":

@@ -16,17 +16,23 @@ one sample per chip *is* AERPAW's correlation vector ``c``.
 computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the
 coherent integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's
 spectrum over the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples
-apart, half a chip). All hypotheses of a sub-range are one batched FFT. The +-``max_cfo_hz`` range is split into
-sub-ranges searched in turn, one per window, starting at the last known offset, so that acquisition costs a
-few milliseconds per period instead of one big search; a peak at the edge of a sub-range (a strong signal's
-sidelobe) extends the search to the neighbour on the same window. About 1e6 cells are searched per window, so
-noise alone peaks near 11.6 dB above the mean correlation power: the few strongest cells above 10.5 dB are
-candidates; the best one is refined by a tracking step and believed at once if its refined post-correlation SNR
-clears 15 dB (noise never does), and otherwise the candidates are verified on the next window, on independent
-data, where only their own few cells are looked at (11 dB: a false lock about once in 1e4 windows of noise).
-This acquires in one or two windows down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the
-pilot is held down to ~ -25 dB. AERPAW's quality is within one standard deviation of its pure-noise value from
-about -20 dB down, so the lock outlasts the information AERPAW's reading carried.
+apart, half a chip), in place, eight hypotheses per batch; the mean power of each row comes from Parseval. The
++-``max_cfo_hz`` range is split into sub-ranges of ``acq_bins_per_period`` (16) hypotheses, searched one per
+window, starting at the last known offset and alternating right and left of it: what one core affords at 10x
+real time while the pilot is absent (a whole sweep of +-12 kHz takes 51 windows, 1.7 s; splitting the period
+into sub-periods would not make it cheaper: the code spans the whole period, so each sub-period still needs all
+8192 lags). Once a lock was had, the known offset's own sub-range is searched every other window, so a pilot
+back after a fade is found again within two windows. A peak at the edge of a sub-range (a strong signal's
+leakage) extends the search to the neighbour on the same window. About 1.3e5 cells are searched per window, so
+noise alone peaks near 10.7 dB above the mean correlation power: the few strongest cells above 10.5 dB are
+candidates. The best one, if above 12 dB, is refined by a tracking step and believed at once if its refined
+post-correlation SNR clears 15 dB (noise never does); the others, and it otherwise, are verified on the next
+window, on independent data: first on their own 45 cells of that window's search grid (8 dB; noise passes about
+once in 12 windows), then by a tracking step at 11 dB (a false lock about once in 1e4 windows of noise). A lock
+is refined once more from where it stopped, so that its first reading is as good as the next. This acquires
+within two windows of the sweep reaching the pilot down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once
+locked, the pilot is held down to ~ -25 dB. AERPAW's quality is within one standard deviation of its
+pure-noise value from about -20 dB down, so the lock outlasts the information AERPAW's reading carried.
 
 *Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase
 drift from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward).
@@ -35,7 +41,8 @@ summed over 80 blocks and the residual carrier offset is the peak of their perio
 (maximum likelihood, refined by Newton steps); the window is then de-rotated by the refined offset,
 transformed once (scipy FFT, complex64), multiplied by the template spectrum over the band, and the code phase
 is refined to a fraction of a sample by Newton's method on |r(tau)|^2, evaluated directly from the band
-spectrum (r, r', r'' as sums over the band). The correlation at one sample per chip, at the refined fractional
+spectrum (r, r', r'' as sums over the band), started at the prediction (after a miss or on a fresh lock, at the
+best point of a 4-per-chip lattice within +-8 samples of it). The correlation at one sample per chip, at the refined fractional
 phase, is a 4095-point inverse FFT of the band spectrum folded modulo the number of chips.
 
 Readings (per window)
@@ -117,15 +124,16 @@ class PnSounder:
     ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
     may move between two windows).
 
-    Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``;
-    ``locked``; ``last_info`` (diagnostics of the last window).
+    Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``,
+    ``acq_steps`` (full refinement/verification steps while acquiring); ``locked``; ``acq_sweep_periods``
+    (windows per sweep of the carrier range); ``last_info`` (diagnostics of the last window).
     """
 
     def __init__(self, spec: PilotSpec = AFAR_PILOT, *, rx_gain_db: float = 0.0, max_cfo_hz: float = 12e3,
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 24, max_misses: int = 4, track_cfo_hz: float = 100.0):
+                 acq_bins_per_period: int = 16, max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
         if not 0 <= max_cfo_hz < spec.samp_rate / 4:
@@ -194,6 +202,11 @@ class PnSounder:
         self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
         self._blk = L // nb
         self._buf = np.empty(L, np.complex64)  # scratch for one window
+        # search scratch, reused (fresh megabyte arrays per call cost as much as the transforms on a busy machine)
+        self._bbuf = np.empty((self._CHUNK, self.M), np.complex64)
+        self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
+        self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
+        self._xc_half = self.bh + self.max_bin + 2
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -206,6 +219,7 @@ class PnSounder:
     def reset(self) -> None:
         """Forget the lock and the counters."""
         self.track: _Track | None = None
+        self._had_lock = False
         self.last_cfo_hz = 0.0
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
@@ -215,6 +229,7 @@ class PnSounder:
         self.detections = 0
         self.dropped_periods = 0
         self.bad_samples = 0
+        self.acq_steps = 0  # full refinement/verification steps run while acquiring (the costly part on noise)
         self.last_info: dict = {}
 
     @property
@@ -229,7 +244,8 @@ class PnSounder:
     def acq_sweep_periods(self) -> int:
         """Windows one sweep of the whole carrier range takes while acquiring (sub-ranges of
         ``acq_bins_per_period`` hypotheses, one per window): a pilot is found within this many windows, plus
-        one for its verification."""
+        one for its verification. Once a lock was had, the known carrier's own sub-range takes every other
+        window (found again within two), and the rest of the sweep twice as long."""
         return len(self._subranges())
 
     def shift(self, samples: float) -> None:
@@ -508,41 +524,52 @@ class PnSounder:
                 left -= H
         return out
 
-    def _search_power(self, X: np.ndarray, lo: int, hi: int) -> np.ndarray:
-        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid), each row over its mean
-        over the lags (H x M, float32). The mean comes from Parseval (sum over the lags of |r|^2 = sum over the
-        band of |X Q*|^2 / M), so each row costs one M-point inverse FFT and one pass for |r|^2."""
+    _CHUNK = 8  # hypotheses per batched inverse FFT (8 rows of 64 kB: in cache from fill to power)
+
+    def _search_power(self, X: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid): (p, scale), p the H x M
+        |r|^2 (float32, a view of a buffer reused by the next call), scale per row 1 / the mean over the lags,
+        from Parseval (sum over the lags of |r|^2 = sum over the band of |X Q*|^2 / M), so that each row costs
+        one in-place M-point inverse FFT and one pass for |r|^2."""
         W, M, bh = self.W, self.M, self.bh
         H = hi - lo + 1
-        idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % self.L
-        Xs = X[idx]
-        view = np.lib.stride_tricks.sliding_window_view(Xs, W)[:H]
+        a = self._xc_half + self.band_f[0] + lo
+        Xs = X[a:a + W + H - 1]  # X is the centred spectrum (see _centred): the rows are views of one slice
+        view = np.lib.stride_tricks.as_strided(Xs, shape=(H, W), strides=(Xs.strides[0], Xs.strides[0]),
+                                               writeable=False)
         ax2 = Xs.real ** 2 + Xs.imag ** 2
         energy = np.correlate(ax2, self._Q2_band, "valid")  # sum over the band of |X Q*|^2, per row
-        scale = ((float(M) * M) / np.maximum(energy, 1e-30)).astype(np.float32)
-        out = np.empty((H, M), np.float32)
-        chunk = 32
-        B = np.empty((min(chunk, H), M), dtype=np.complex64)
-        for s in range(0, H, chunk):
-            v = view[s:s + chunk]
+        scale = (float(M) * M) / np.maximum(energy.astype(np.float64), 1e-30)
+        if self._pbuf.shape[0] < H:
+            self._pbuf = np.empty((H, M), np.float32)
+        out = self._pbuf[:H]
+        B, tmp = self._bbuf, self._tbuf
+        for s in range(0, H, self._CHUNK):
+            v = view[s:s + self._CHUNK]
             n = v.shape[0]
             Bv = B[:n]
             Bv[:, bh + 1:M - bh] = 0
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
-            F = sfft.ifft(Bv, axis=1, workers=1)  # (overwrite_x is slower here)
+            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)  # in place in the buffer
             p = out[s:s + n]
             np.multiply(F.real, F.real, out=p)
-            p += F.imag ** 2
-            p *= scale[s:s + n, None]
-        return out
+            np.multiply(F.imag, F.imag, out=tmp[:n])
+            p += tmp[:n]
+        return out, scale
 
     def _search(self, X: np.ndarray, lo: int, hi: int):
         """Per hypothesis lo..hi: the peak over the mean correlation power of its lags, and the lag of that peak
         (samples)."""
-        p = self._search_power(X, lo, hi)
+        p, scale = self._search_power(X, lo, hi)
         am = np.argmax(p, axis=1)
-        return p[np.arange(p.shape[0]), am].astype(np.float64), am * self.acq_lag_step
+        return p[np.arange(p.shape[0]), am] * scale, am * self.acq_lag_step
+
+    def _centred(self, X: np.ndarray) -> np.ndarray:
+        """The bins -K..K of an L-point spectrum as one contiguous array (K = band half-width + carrier range +
+        the two bins the search and the gate look beyond it): every search row is then a slice of it."""
+        K = self._xc_half
+        return np.concatenate((X[self.L - K:], X[:K + 1]))
 
     def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
         """A candidate of the previous window, looked at on this one before the full verification: its own
@@ -550,11 +577,11 @@ class PnSounder:
         code phase drift of 20 ppm many times over), at least ``gate_threshold`` over the mean. On noise a
         window's 45 cells (3 candidates) pass 8 dB about once in 12 windows, so the full step runs rarely;
         a candidate that is a pilot at the acquisition threshold passes almost always."""
-        d0 = int(round(cfo / self.df))
-        p = self._search_power(X, d0 - 1, d0 + 1)
+        d0 = max(-self.max_bin, min(self.max_bin, int(round(cfo / self.df))))
         m0 = int(round(tau / self.acq_lag_step))
+        p, scale = self._search_power(X, d0 - 1, d0 + 1)
         cols = (m0 + np.arange(-2, 3)) % self.M
-        return bool(p[:, cols].max() >= self.gate_threshold)
+        return bool((p[:, cols].max(axis=1) * scale).max() >= self.gate_threshold)
 
     def _locked(self, x: np.ndarray, res: dict, good: float, ratio: float) -> dict:
         # A candidate refined from a cell a few bins off (a strong pilot's leakage into the next sub-range) may
@@ -565,6 +592,7 @@ class PnSounder:
             if not res2["detected"] or res2["stat_db"] < res["stat_db"] + 0.1:
                 break
             res = res2
+        self._had_lock = True
         self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
         self.track.n_fixes = 1
         self.last_cfo_hz = res["cfo_hz"]
@@ -576,21 +604,34 @@ class PnSounder:
     def _acquire(self, x: np.ndarray, good: float) -> dict:
         # candidates of the previous window, verified on this one
         X = sfft.fft(x, workers=1)
+        Xc = self._centred(X)
         pending, self._pending = self._pending, []
         for cfo, tau in pending:
-            if not self._gate(X, cfo, tau):
+            if not self._gate(Xc, cfo, tau):
                 continue
+            self.acq_steps += 1
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
         if not self._acq_queue:
             self._acq_queue = self._subranges()
             self._acq_pos_i = 0
+            self._acq_tick = 0
         n = len(self._acq_queue)
-        i = self._acq_pos_i % n
+        if self._had_lock and n > 1:
+            # the carrier was known: its own sub-range (the first) every other window, the sweep in between,
+            # so that a pilot back after a fade is found within two windows however long it was away
+            if self._acq_tick % 2 == 0:
+                i = 0
+            else:
+                i = 1 + self._acq_pos_i % (n - 1)
+                self._acq_pos_i += 1
+        else:
+            i = self._acq_pos_i % n
+            self._acq_pos_i = (i + 1) % n
+        self._acq_tick += 1
         lo, hi = self._acq_queue[i]
-        self._acq_pos_i = (i + 1) % n
-        r, g = self._search(X, lo, hi)
+        r, g = self._search(Xc, lo, hi)
         bins, ratios, lags = [np.arange(lo, hi + 1)], [r], [g]
         searched = {(lo, hi)}
         # a strong peak at the edge of the sub-range may be the Doppler sidelobe of a pilot next door: look there
@@ -609,7 +650,7 @@ class PnSounder:
                 break
             searched.add(nb)
             lo, hi = nb
-            r, g = self._search(X, lo, hi)
+            r, g = self._search(Xc, lo, hi)
             bins.append(np.arange(lo, hi + 1))
             ratios.append(r)
             lags.append(g)
@@ -631,7 +672,8 @@ class PnSounder:
         self._pending = []
         for n_c, (d, tau, ratio) in enumerate(picked):
             if n_c == 0 and ratio >= self.refine_threshold:
-                # strong enough to be worth refining now (noise gets here about once in 40 windows)
+                # strong enough to be worth refining now (noise gets here about once in 60 windows)
+                self.acq_steps += 1
                 res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
                 if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
                     return self._locked(x, res, good, best)
