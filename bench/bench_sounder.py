@@ -8,13 +8,15 @@ The whole process is pinned to one core (sched_setaffinity; GNU Radio's threads 
 runs on one core. Inputs: the AFAR pilot (2 Msps) through channels.channel_model, held in memory and played by
 a vector source, one signal per regime:
 
-    noise           pilot absent (white noise): searching, every window
-    acquisition     Ec/N0 -21 dB (the acquisition limit), carrier -11.9 kHz (searched last): the windows
-                    before the lock, pilot present
-    locked -25 dB   6 windows at -10 dB to lock, then -25 dB (held, not acquirable): the locked windows
+    start-up search     white noise, the first windows after a reset (the wide search: a sweep in 5 windows)
+    noise               pilot absent (white noise): the steady search, every window after the start-up ones
+    acquisition -21 dB  noise through the start-up search, then the pilot at Ec/N0 -21 dB (the acquisition
+                        limit), carrier -11.9 kHz (searched last but one): the windows before the lock
+    ... from the start  the same pilot from the first window (the start-up search)
+    locked -25 dB       6 windows at -10 dB to lock, then -25 dB (held, not acquirable): the locked windows
     locked -10/+10/+30 dB   carrier 1 kHz, 2 ppm
-    cfo +-12 kHz    +11.9 kHz and -11.9 kHz, 10 dB, 2 ppm (acquired at the end of the sweep)
-    20 ppm          10 dB, 5 kHz, 20 ppm sample clock offset
+    cfo +-11.9 kHz      10 dB, 2 ppm (acquired at the end of the first sweep)
+    20 ppm              10 dB, 5 kHz, 20 ppm sample clock offset
 
 1. Throughput per regime (Msps), each the best of 3 runs (the machine is shared), as thread CPU time of the
    working thread AND wall time:
@@ -35,8 +37,8 @@ a vector source, one signal per regime:
    notes (stream offset, time.perf_counter()) just before it hands each chunk on; the stamp block notes
    perf_counter when each meas message arrives. A meas message's t gives its window, the window's last sample
    the chunk that carried it: latency = arrival - hand-over of that chunk. p50 / p99 per regime.
-4. Acquisition latency per regime: windows from the start of the signal (pilot onset) to the first calibrated
-   reading (carrier within 50 Hz), from the core runs.
+4. Acquisition latency per regime: windows from the pilot onset to the first calibrated reading (carrier within
+   50 Hz), from the core runs.
 5. (--mc) Monte Carlo: pure-noise windows (calibrated readings are false locks) and -21 dB pilots (share
    acquired within the first sweep).
 6. Robustness: both chains on the same signals (60 periods each) over carrier offset, clock offset and Ec/N0.
@@ -82,6 +84,7 @@ CLEAN_POWER_DB = 20 * math.log10(4093 * P.amplitude)
 TUNED = (2 * math.pi / 8000, 2 * math.pi / 400)
 EXAMPLE = (2 * math.pi / 100, 2 * math.pi / 100)
 SWEEP = PnSounder().acq_sweep_periods
+START = PnSounder().acq_start_windows
 
 
 def make_signal(n_periods, snr_db=10.0, cfo_hz=1000.0, ppm=0.0, seed=1, delay=3):
@@ -188,37 +191,42 @@ def first_good(ok, run=10):
 
 # ---------------------------------------------------------------- regimes
 def regime_signals(n):
-    """name -> (signal, true carrier or None, the core state whose windows count: 'search' or 'locked')."""
+    """name -> (signal, true carrier or None, the core state whose windows count: 'start', 'search' or
+    'locked'). The steady-search regimes begin with START windows of noise (the start-up search), not counted."""
     pre = make_signal(6, snr_db=-10.0, cfo_hz=1000.0, seed=21)
-    return {
-        "noise": (make_signal(n, snr_db=None, seed=3), None, "search"),
-        "acquisition -21 dB": (make_signal(SWEEP + 4, snr_db=-21.0, cfo_hz=-11900.0, ppm=2.0, seed=5, delay=777),
-                               -11900.0, "search"),
+    noise = make_signal(n + START, snr_db=None, seed=3)
+    acq = make_signal(SWEEP + 4, snr_db=-21.0, cfo_hz=-11900.0, ppm=2.0, seed=5, delay=777)
+    return {  # name: (signal, carrier, state counted, pilot onset window)
+        "start-up search": (noise[:START * L], None, "start", None),
+        "noise": (noise, None, "search", None),
+        "acquisition -21 dB": (np.concatenate([make_signal(START, snr_db=None, seed=4), acq]), -11900.0, "search",
+                               START),
+        "acquisition -21 dB from the start": (acq[:12 * L], -11900.0, "start", 0),
         "locked -25 dB": (np.concatenate([pre, make_signal(n, snr_db=-25.0, cfo_hz=1000.0, seed=22)]), 1000.0,
-                          "locked"),
-        "locked -10 dB": (make_signal(n, snr_db=-10.0, cfo_hz=1000.0, ppm=2.0, seed=6), 1000.0, "locked"),
-        "locked +10 dB": (make_signal(n, snr_db=10.0, cfo_hz=1000.0, ppm=2.0, seed=7), 1000.0, "locked"),
-        "locked +30 dB": (make_signal(n, snr_db=30.0, cfo_hz=1000.0, ppm=2.0, seed=8), 1000.0, "locked"),
-        "cfo +11.9 kHz": (make_signal(n + SWEEP, snr_db=10.0, cfo_hz=11900.0, ppm=2.0, seed=9), 11900.0, "locked"),
-        "cfo -11.9 kHz": (make_signal(n + SWEEP, snr_db=10.0, cfo_hz=-11900.0, ppm=2.0, seed=10), -11900.0,
-                          "locked"),
-        "20 ppm": (make_signal(n, snr_db=10.0, cfo_hz=5000.0, ppm=20.0, seed=11), 5000.0, "locked"),
+                          "locked", 0),
+        "locked -10 dB": (make_signal(n, snr_db=-10.0, cfo_hz=1000.0, ppm=2.0, seed=6), 1000.0, "locked", 0),
+        "locked +10 dB": (make_signal(n, snr_db=10.0, cfo_hz=1000.0, ppm=2.0, seed=7), 1000.0, "locked", 0),
+        "locked +30 dB": (make_signal(n, snr_db=30.0, cfo_hz=1000.0, ppm=2.0, seed=8), 1000.0, "locked", 0),
+        "cfo +11.9 kHz": (make_signal(n, snr_db=10.0, cfo_hz=11900.0, ppm=2.0, seed=9), 11900.0, "locked", 0),
+        "cfo -11.9 kHz": (make_signal(n, snr_db=10.0, cfo_hz=-11900.0, ppm=2.0, seed=10), -11900.0, "locked", 0),
+        "20 ppm": (make_signal(n, snr_db=10.0, cfo_hz=5000.0, ppm=20.0, seed=11), 5000.0, "locked", 0),
     }
 
 
 def core_windows(x, cfo_true, runs=3):
-    """Per window: best thread-CPU and wall seconds over the runs, the state before it (True: locked), and the
-    first calibrated reading with the right carrier (acquisition latency, windows)."""
+    """Per window: best thread-CPU and wall seconds over the runs, the state before it ('locked', 'start': the
+    start-up search after a reset, 'search': the steady search), and the first calibrated reading with the right
+    carrier (acquisition latency, windows)."""
     nw = x.size // L
     cpu = np.full(nw, np.inf)
     wall = np.full(nw, np.inf)
-    locked = np.zeros(nw, bool)
+    state = np.empty(nw, object)
     first = None
     for _ in range(runs):
         s = PnSounder()
         for k in range(nw):
             w = x[k * L:(k + 1) * L]
-            locked[k] = s.locked
+            state[k] = "locked" if s.locked else "start" if s.searching_fast else "search"
             w0, c0 = time.perf_counter(), time.thread_time()
             r = s.process_period(w, k)
             c1, w1 = time.thread_time(), time.perf_counter()
@@ -226,11 +234,12 @@ def core_windows(x, cfo_true, runs=3):
             wall[k] = min(wall[k], w1 - w0)
             if first is None and cfo_true is not None and r is not None and abs(r["cfo_hz"] - cfo_true) < 50.0:
                 first = k
-    return cpu, wall, locked, first
+    return cpu, wall, state, first
 
 
 def core_profile(x, mask):
-    """Top three own-time functions of the core over the windows in mask."""
+    """Top three own-time functions of the core over the windows in mask (the same sequence of states as in
+    core_windows: the core is deterministic)."""
     s = PnSounder()
     pr = cProfile.Profile()
     for k in range(x.size // L):
@@ -241,8 +250,16 @@ def core_profile(x, mask):
     st = pstats.Stats(pr)
     total = sum(v[2] for v in st.stats.values()) or 1.0
     rows = sorted(((v[2], f"{Path(k[0]).name}:{k[2]}") for k, v in st.stats.items()), reverse=True)[:3]
-    names = {"{built-in method scipy.fft._pocketfft.pypocketfft.c2c}": "FFTs (pocketfft)"}
-    return [{"function": names.get(n, n.replace("~:0:", "")), "share": round(t / total, 3)} for t, n in rows]
+    return [{"function": _pretty(n), "share": round(t / total, 3)} for t, n in rows]
+
+
+def _pretty(name):
+    """A readable name for a cProfile entry."""
+    if "pocketfft" in name:
+        return "FFTs (pocketfft)"
+    if name.startswith("~:<method '"):
+        return "numpy " + name.split("'")[1] + (" (ufunc)" if "ufunc" in name else "")
+    return name.replace("~:<built-in method ", "").rstrip(">").replace("sounder.py:", "")
 
 
 class LatencyProbe(gr.sync_block):
@@ -352,10 +369,10 @@ def main(argv=None):
     print("\nPer regime, one core; Msps as thread/process CPU time (wall time in brackets); ratio = CPU over CPU:")
     print(f"  {'regime':20} {'core':>13} {'flowgraph':>13} {'reference':>13} {'core/ref':>8} {'fg/ref':>6} "
           f"{'x RT':>5} {'lat p50/p99 ms':>14} {'acq':>4}  profile")
-    for name, (x, cfo, state) in sigs.items():
-        c_cpu, c_wall, locked, first = core_windows(x, cfo)
-        mask = locked if state == "locked" else ~locked
-        if cfo is not None and state == "search":
+    for name, (x, cfo, state, onset) in sigs.items():
+        c_cpu, c_wall, states, first = core_windows(x, cfo)
+        mask = states == state
+        if cfo is not None and state != "locked":
             mask &= np.arange(mask.size) < (first if first is not None else mask.size)
         ns = int(mask.sum()) * L
         fg = best_of(lambda: ours_flowgraph(x))
@@ -368,7 +385,8 @@ def main(argv=None):
                "flowgraph_msps_cpu": msps(x.size, fg[1]), "flowgraph_msps_wall": msps(x.size, fg[0]),
                "reference_msps_cpu": msps(x.size, ref[1]), "reference_msps_wall": msps(x.size, ref[0]),
                "latency_ms_p50": 1e3 * pct(lat, 50), "latency_ms_p99": 1e3 * pct(lat, 99),
-               "latency_messages": int(lat.size), "acquisition_windows": first, "profile": prof}
+               "latency_messages": int(lat.size),
+               "acquisition_windows": None if first is None or onset is None else first - onset, "profile": prof}
         row["ratio_core_over_reference"] = row["core_msps_cpu"] / row["reference_msps_cpu"]
         row["ratio_flowgraph_over_reference"] = row["flowgraph_msps_cpu"] / row["reference_msps_cpu"]
         row["x_real_time_core"] = row["core_msps_cpu"] / (FS / 1e6)
@@ -380,7 +398,7 @@ def main(argv=None):
               f"{row['reference_msps_cpu']:5.1f} ({row['reference_msps_wall']:5.1f}) "
               f"{row['ratio_core_over_reference']:7.1f}x {row['ratio_flowgraph_over_reference']:5.1f}x "
               f"{row['x_real_time_core']:5.1f} {row['latency_ms_p50']:6.1f}/{row['latency_ms_p99']:6.1f} "
-              f"{'-' if first is None else first:>4}  {top}", flush=True)
+              f"{'-' if row['acquisition_windows'] is None else row['acquisition_windows']:>4}  {top}", flush=True)
     worst = min(rows, key=lambda r: r["core_msps_cpu"])
     print(f"  worst regime for the core: {worst['regime']} {worst['core_msps_cpu']:.1f} Msps CPU "
           f"({worst['x_real_time_core']:.1f}x real time, {worst['ratio_core_over_reference']:.1f}x the reference)")

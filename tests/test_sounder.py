@@ -24,9 +24,7 @@ from afar_blocks.pmtutil import from_pmt
 L = AFAR_PILOT.period_samples
 FS = AFAR_PILOT.samp_rate
 SPS = AFAR_PILOT.samples_per_chip
-# +-12 kHz in sub-ranges of 16 bins, one per window (what one core can afford at 10x real time): the last one
-# is searched in window 51 (the sub-ranges alternate right and left of 0), its candidate verified on the next
-ACQ_PERIODS = PnSounder().acq_sweep_periods + 2
+ACQ_PERIODS = 6  # +-12 kHz in sub-ranges of 160 bins: the last one is searched in the 5th window
 
 
 def pilot_power(spec=AFAR_PILOT, level=1.0, taps=(1.0,)):
@@ -154,7 +152,7 @@ def test_power_tracks_the_level_until_clipping():
 
 @pytest.mark.parametrize("cfo_hz,ppm,snr_db", [(10_000.0, 20.0, 10.0), (-10_000.0, -20.0, 0.0)])
 def test_lock_holds_at_10khz_and_20ppm(cfo_hz, ppm, snr_db):
-    n = ACQ_PERIODS + 35  # the sweep reaches 10 kHz in about window 40; then ~35 locked periods for the drift fit
+    n = 40
     readings, ps, qs, snd = sound(n, snr_db=snr_db, cfo_hz=cfo_hz, clock_ppm=ppm, skip=40000, seed=3)
     assert len(readings) == n and ps.size == n and qs.size == n  # one reading per period, on every output
     first = next(i for i, r in enumerate(readings) if not math.isnan(r["snr_db"]))
@@ -246,14 +244,13 @@ def _run_vector(x, tags=(), **kw):
     return [from_pmt(dbg.get_message(i)) for i in range(dbg.num_messages())], np.array(ps.data()), snd
 
 
-def _noisy_pilot(n_periods, snr_db=10.0, cfo_hz=800.0, seed=2, start=0, level=1.0):
-    """The pilot (from sample ``start`` of the stream, times ``level``) at carrier ``cfo_hz`` in white noise of
-    the variance that makes Ec/N0 = snr_db for a unit level."""
+def _noisy_pilot(n_periods, snr_db=10.0, cfo_hz=800.0, seed=2, start=0):
+    """The pilot (from sample ``start`` of the stream) at carrier ``cfo_hz`` in white noise at Ec/N0 snr_db."""
     rng = np.random.default_rng(seed)
     n = n_periods * L
     x = AFAR_PILOT.stream(n, start).astype(np.complex128) * np.exp(2j * np.pi * cfo_hz / FS * np.arange(n))
     nv = math.sqrt(pilot_power() * SPS / 10 ** (snr_db / 10))
-    return level * x + nv * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / math.sqrt(2)
+    return x + nv * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / math.sqrt(2)
 
 
 def _rx_time_tag(offset, secs, frac):
@@ -270,7 +267,7 @@ def test_times_from_start_time_and_sample_count():
 def test_times_from_rx_time_tags_and_a_gap():
     """UHD tags the first sample, and the first sample after an overflow; readings carry those times, the
     partial period before a gap gives no reading, and the lock survives the gap."""
-    x = _noisy_pilot(20, cfo_hz=150.0)  # in the first sub-range searched: locked from the first window on
+    x = _noisy_pilot(20)
     drop = 30_000  # an overflow: 30000 samples lost after sample 9.5 periods
     cut = int(9.5 * L)
     y = np.concatenate([x[:cut], x[cut + drop:]])
@@ -320,8 +317,8 @@ def test_core_refuses_bad_parameters():
 
 # ---------------------------------------------------------------- the regimes (core only: numpy signals, fast)
 def _first_fix(snd, x, cfo_hz, tol_hz=50.0):
-    """Windows of x through the core: index of the first calibrated reading, and whether any calibrated
-    reading had the wrong carrier (a false lock)."""
+    """Windows of x through the core: index of the first calibrated reading, and the number of calibrated
+    readings with a wrong carrier (false locks)."""
     first, wrong = None, 0
     for k in range(x.size // L):
         r = snd.process_period(x[k * L:(k + 1) * L], k)
@@ -333,44 +330,57 @@ def _first_fix(snd, x, cfo_hz, tol_hz=50.0):
     return first, wrong
 
 
-def test_noise_never_locks_and_is_cheap():
-    """Pure noise, 300 windows: no calibrated reading (a false lock is ~1e-4 per window: P(any in 300) ~ 3 %),
-    and the costly full verification runs on few windows: a pending candidate must first pass 8 dB on its own
-    45 cells (P ~ 45 exp(-6.3) = 8 % of windows) and the best cell is refined at once only above 12 dB
-    (P ~ 1.3e5 exp(-15.8) = 2 %): ~10 % expected, 20 % is a 4-sigma bound for 300 windows."""
-    rng = np.random.default_rng(5)
-    snd = PnSounder()
-    n = 300
+def _noise_windows(snd, n, seed, sigma=0.3):
+    rng = np.random.default_rng(seed)
+    out = []
     for k in range(n):
-        x = (0.3 * (rng.standard_normal(L) + 1j * rng.standard_normal(L))).astype(np.complex64)
-        r = snd.process_period(x, k)
-        assert r is not None and math.isnan(r["snr_db"]) and math.isnan(r["cfo_hz"]), (k, r)
+        x = (sigma * (rng.standard_normal(L) + 1j * rng.standard_normal(L))).astype(np.complex64)
+        out.append(snd.process_period(x, k))
+    return out
+
+
+def test_noise_never_locks_and_is_cheap():
+    """Pure noise, 300 windows (the start-up search, then the steady one): no calibrated reading (a false lock
+    is ~1e-4 per window: P(any in 300) ~ 3 %), and the costly full verification runs on few windows: a pending
+    candidate must first pass 8 dB on its own 45 cells (P ~ 45 exp(-6.3) = 8 % of windows at most) and the best
+    cell is refined at once only above 12 dB (P ~ 1.3e5 exp(-15.8) = 2 % per steady window, 17 % per start-up
+    window): ~10 % expected, 20 % is a 4-sigma bound for 300 windows."""
+    snd = PnSounder()
+    r = _noise_windows(snd, 300, seed=5)
+    assert all(x is not None and math.isnan(x["snr_db"]) and math.isnan(x["cfo_hz"]) for x in r)
     assert not snd.locked and snd.detections == 0
-    assert snd.acq_steps <= 0.20 * n, snd.acq_steps
+    assert snd.acq_steps <= 0.20 * len(r), snd.acq_steps
 
 
-def test_acquires_at_minus_21_db():
+@pytest.mark.parametrize("after_noise", [False, True])
+def test_acquires_at_minus_21_db(after_noise):
     """Ec/N0 = -21 dB: post-correlation SNR 15.1 dB over the 4095 chips, less the grid losses (half a bin of
     carrier: up to 3.9 dB, a quarter chip of lag: up to 1.4 dB) against the 10.5 dB candidate threshold. Over
-    20 random pilots (carrier in the first sub-range, random code phase and fractional bin), measured: 19 of
-    20 found in the first sweep, within 2 windows (before this change: 18 of 20); >= 16 of 20 demanded, and no
+    20 random pilots (carrier in the first sub-range, random code phase and fractional bin), present from the
+    start (the start-up search) or after the start-up search has given way to the steady one: measured 19 or 20
+    of 20 found within 2 windows (before the steady search existed: 18 of 20); >= 16 of 20 demanded, and no
     reading with a wrong carrier."""
     found = 0
     for trial in range(20):
         rng = np.random.default_rng(100 + trial)
         cfo = float(rng.uniform(-200.0, 200.0))
+        snd = PnSounder()
+        if after_noise:
+            _noise_windows(snd, snd.acq_start_windows, seed=300 + trial, sigma=math.sqrt(pilot_power() * SPS / 2))
         x = _noisy_pilot(4, snr_db=-21.0, cfo_hz=cfo, seed=200 + trial, start=int(rng.integers(0, L)))
-        first, wrong = _first_fix(PnSounder(), x, cfo)
+        first, wrong = _first_fix(snd, x, cfo)
         assert wrong == 0
         found += first is not None and first <= 2
     assert found >= 16, found
 
 
 def test_acquisition_latency_bounded_by_the_sweep():
-    """A pilot at the far end of the carrier range (+11.9 kHz, Ec/N0 0 dB) is found by the time the sweep gets
-    there: within acq_sweep_periods + 1 windows, and not by luck long before (its sub-range comes last but
-    one; a strong pilot is chased from the edge of a neighbouring sub-range, a few windows early at most)."""
+    """The pilot appears at the far end of the carrier range (+11.9 kHz, Ec/N0 0 dB) once the start-up search
+    is over: it is found by the time the steady sweep gets there, within acq_sweep_periods + 1 windows, and not
+    by luck long before (its sub-range comes last but one; a strong pilot is chased from the edge of a
+    neighbouring sub-range, a few windows early at most)."""
     snd = PnSounder()
+    _noise_windows(snd, snd.acq_start_windows, seed=9, sigma=math.sqrt(pilot_power() * SPS / 2))
     n = snd.acq_sweep_periods + 2
     first, wrong = _first_fix(snd, _noisy_pilot(n, snr_db=0.0, cfo_hz=11900.0, seed=9, start=777), 11900.0)
     assert wrong == 0 and first is not None
@@ -382,12 +392,9 @@ def test_reacquisition_near_the_known_offset_is_fast():
     search starts at the last known carrier, so it is back within 2 windows, not a sweep later."""
     cfo = 7000.0
     snd = PnSounder()
-    first, _ = _first_fix(snd, _noisy_pilot(30, snr_db=0.0, cfo_hz=cfo, seed=4), cfo)
+    first, _ = _first_fix(snd, _noisy_pilot(8, snr_db=0.0, cfo_hz=cfo, seed=4), cfo)
     assert first is not None and snd.locked
-    rng = np.random.default_rng(6)
-    nv = math.sqrt(pilot_power() * SPS)
-    for k in range(20):
-        snd.process_period((nv * (rng.standard_normal(L) + 1j * rng.standard_normal(L)) / math.sqrt(2)), k)
+    _noise_windows(snd, 20, seed=6, sigma=math.sqrt(pilot_power() * SPS / 2))
     assert not snd.locked
     again, wrong = _first_fix(snd, _noisy_pilot(6, snr_db=-10.0, cfo_hz=cfo, seed=8, start=12345), cfo)
     assert wrong == 0 and again is not None and again <= 2, again

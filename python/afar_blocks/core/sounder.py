@@ -13,37 +13,40 @@ root-raised cosine at unit DC gain (``firdes.root_raised_cosine(1, ...)``), so t
 one sample per chip *is* AERPAW's correlation vector ``c``.
 
 *Acquisition* (no lock yet): a search over carrier offset and code phase at once. The window's spectrum X is
-computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the
-coherent integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's
-spectrum over the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples
-apart, half a chip), in place, eight hypotheses per batch; the mean power of each row comes from Parseval. The
-+-``max_cfo_hz`` range is split into sub-ranges of ``acq_bins_per_period`` (16) hypotheses, searched one per
-window, starting at the last known offset and alternating right and left of it: what one core affords at 10x
-real time while the pilot is absent (a whole sweep of +-12 kHz takes 51 windows, 1.7 s; splitting the period
-into sub-periods would not make it cheaper: the code spans the whole period, so each sub-period still needs all
-8192 lags). Once a lock was had, the known offset's own sub-range is searched every other window, so a pilot
-back after a fade is found again within two windows. A peak at the edge of a sub-range (a strong signal's
-leakage) extends the search to the neighbour on the same window. About 1.3e5 cells are searched per window, so
-noise alone peaks near 10.7 dB above the mean correlation power: the few strongest cells above 10.5 dB are
-candidates. The best one, if above 12 dB, is refined by a tracking step and believed at once if its refined
-post-correlation SNR clears 15 dB (noise never does); the others, and it otherwise, are verified on the next
-window, on independent data: first on their own 45 cells of that window's search grid (8 dB; noise passes about
-once in 12 windows), then by a tracking step at 11 dB (a false lock about once in 1e4 windows of noise). A lock
-is refined once more from where it stopped, so that its first reading is as good as the next. This acquires
-within two windows of the sweep reaching the pilot down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once
-locked, the pilot is held down to ~ -25 dB. AERPAW's quality is within one standard deviation of its
-pure-noise value from about -20 dB down, so the lock outlasts the information AERPAW's reading carried.
+computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the coherent
+integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's spectrum over
+the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples apart, half a chip), in
+place, eight hypotheses per batch; the mean power of each row comes from Parseval. The +-``max_cfo_hz`` range is
+split into sub-ranges searched one per window, starting at the last known offset and alternating right and left of
+it. After a reset, the start-up search takes ``acq_start_bins_per_period`` (160) hypotheses per window, a sweep of
++-12 kHz in 5 windows, for ``acq_start_sweeps`` (2) sweeps; then, the pilot being absent, the steady search takes
+``acq_bins_per_period`` (16): what one core affords at 10x real time for as long as the pilot stays away (a sweep
+in 51 windows, 1.7 s). A sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period
+into sub-periods would not make it cheaper (the code spans the whole period, so each sub-period still needs all
+8192 lags, and the fewer carrier hypotheses are paid back in sub-periods). Once a lock was had, the known offset's
+own sub-range is searched every other window, so a pilot back after a fade is found again within two windows. A
+peak at the edge of a sub-range (a strong signal's leakage) extends the search to the neighbour on the same
+window. About 1.3e5 cells are searched per window (1.3e6 at start-up), so noise alone peaks near 10.7 dB (11.6)
+above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
+dB, is refined by a tracking step and believed at once if its refined post-correlation SNR clears 15 dB (noise
+never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
+own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
+at 11 dB (a false lock about once in 1e4 windows of noise). A lock is refined once more from where it stopped, so
+that its first reading is as good as the next. This acquires within two windows of the sweep reaching the pilot
+down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the pilot is held down to ~ -25 dB. AERPAW's
+quality is within one standard deviation of its pure-noise value from about -20 dB down, so the lock outlasts the
+information AERPAW's reading carried.
 
-*Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase
-drift from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward).
-Per window: the pilot is wiped off with the template at the predicted code phase, the wiped samples are
-summed over 80 blocks and the residual carrier offset is the peak of their periodogram within +-100 Hz
-(maximum likelihood, refined by Newton steps); the window is then de-rotated by the refined offset,
-transformed once (scipy FFT, complex64), multiplied by the template spectrum over the band, and the code phase
-is refined to a fraction of a sample by Newton's method on |r(tau)|^2, evaluated directly from the band
-spectrum (r, r', r'' as sums over the band), started at the prediction (after a miss or on a fresh lock, at the
-best point of a 4-per-chip lattice within +-8 samples of it). The correlation at one sample per chip, at the refined fractional
-phase, is a 4095-point inverse FFT of the band spectrum folded modulo the number of chips.
+*Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase drift
+from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward). Per window:
+the pilot is wiped off with the template at the predicted code phase, the wiped samples are summed over 80 blocks
+and the residual carrier offset is the peak of their periodogram within +-100 Hz (maximum likelihood, refined by
+Newton steps); the window is then de-rotated by the refined offset, transformed once (scipy FFT, complex64),
+multiplied by the template spectrum over the band, and the code phase is refined to a fraction of a sample by
+Newton's method on |r(tau)|^2, evaluated directly from the band spectrum (r, r', r'' as sums over the band),
+started at the prediction (after a miss or on a fresh lock, at the best point of a 4-per-chip lattice within +-8
+samples of it). The correlation at one sample per chip, at the refined fractional phase, is a 4095-point inverse
+FFT of the band spectrum folded modulo the number of chips.
 
 Readings (per window)
 ---------------------
@@ -121,27 +124,31 @@ class PnSounder:
     ``acq_threshold_db`` / ``confirm_threshold_db`` / ``strong_threshold_db`` (acquisition: candidate cells,
     their verification on the next window, immediate lock), ``acq_candidates`` (candidates per window),
     ``acq_bins_per_period`` (carrier hypotheses searched per window while acquiring: the cost knob),
+    ``acq_start_bins_per_period`` / ``acq_start_sweeps`` (the faster, costlier search after a reset),
     ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
     may move between two windows).
 
     Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``,
     ``acq_steps`` (full refinement/verification steps while acquiring); ``locked``; ``acq_sweep_periods``
-    (windows per sweep of the carrier range); ``last_info`` (diagnostics of the last window).
+    (windows per steady sweep of the carrier range), ``acq_start_windows``, ``searching_fast`` (the start-up
+    search is on); ``last_info`` (diagnostics of the last window).
     """
 
     def __init__(self, spec: PilotSpec = AFAR_PILOT, *, rx_gain_db: float = 0.0, max_cfo_hz: float = 12e3,
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 16, max_misses: int = 4, track_cfo_hz: float = 100.0):
+                 acq_bins_per_period: int = 16, acq_start_bins_per_period: int = 160, acq_start_sweeps: int = 2,
+                 max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
         if not 0 <= max_cfo_hz < spec.samp_rate / 4:
             raise ValueError(f"max_cfo_hz must be in [0, samp_rate/4), got {max_cfo_hz}")
         if not 0 <= max_bad_fraction < 0.5:
             raise ValueError(f"max_bad_fraction must be in [0, 0.5), got {max_bad_fraction}")
-        if acq_bins_per_period < 1 or max_misses < 0:
-            raise ValueError("acq_bins_per_period must be >= 1 and max_misses >= 0")
+        if acq_bins_per_period < 1 or acq_start_bins_per_period < 1 or acq_start_sweeps < 0 or max_misses < 0:
+            raise ValueError("acq_bins_per_period and acq_start_bins_per_period must be >= 1, "
+                             "acq_start_sweeps and max_misses >= 0")
         self.spec = spec
         self.rx_gain_db = float(rx_gain_db)
         self.max_cfo_hz = float(max_cfo_hz)
@@ -155,6 +162,8 @@ class PnSounder:
         self.strong_threshold_db = float(strong_threshold_db)
         self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
+        self.acq_start_bins_per_period = int(acq_start_bins_per_period)
+        self.acq_start_sweeps = int(acq_start_sweeps)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
         self.track_radius = 2.0  # samples: how far the code phase may stray from its prediction while tracking
@@ -223,6 +232,8 @@ class PnSounder:
         self.last_cfo_hz = 0.0
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
+        self._acq_windows = 0  # windows searched since the reset
+        self._acq_h = 0  # hypotheses per window of the current queue
         self._pending: list[tuple[float, float]] = []
         self.periods = 0
         self.readings = 0
@@ -246,7 +257,19 @@ class PnSounder:
         ``acq_bins_per_period`` hypotheses, one per window): a pilot is found within this many windows, plus
         one for its verification. Once a lock was had, the known carrier's own sub-range takes every other
         window (found again within two), and the rest of the sweep twice as long."""
-        return len(self._subranges())
+        return len(self._subranges(self.acq_bins_per_period))
+
+    @property
+    def searching_fast(self) -> bool:
+        """True while the next window, if searched, gets the start-up search."""
+        return self.track is None and not self._had_lock and self._acq_windows < self.acq_start_windows
+
+    @property
+    def acq_start_windows(self) -> int:
+        """Windows of the start-up search after a reset, before any lock: ``acq_start_sweeps`` sweeps of
+        ``acq_start_bins_per_period`` hypotheses per window (a pilot present from the start is found within
+        one such sweep, 5 windows by default), at about 3x the cost of a window of the steady search."""
+        return self.acq_start_sweeps * len(self._subranges(self.acq_start_bins_per_period))
 
     def shift(self, samples: float) -> None:
         """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
@@ -506,9 +529,9 @@ class PnSounder:
                 "cfo_hz": cfo, "delay": tau, "snr_db": snr_db, "rss_dbfs": rss_dbfs, "c": c}
 
     # -- acquisition
-    def _subranges(self) -> list[tuple[int, int]]:
+    def _subranges(self, H: int) -> list[tuple[int, int]]:
         """Carrier hypotheses (in bins) split into sub-ranges, nearest to the last known offset first."""
-        D, H = self.max_bin, self.acq_bins_per_period
+        D = self.max_bin
         centre = int(round(self.last_cfo_hz / self.df))
         centre = max(-D, min(D, centre))
         lo0 = max(-D, centre - H // 2)
@@ -613,8 +636,12 @@ class PnSounder:
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
-        if not self._acq_queue:
-            self._acq_queue = self._subranges()
+        # the start-up search (wide sub-ranges, a few sweeps) until the steady one (narrow, cheap) takes over
+        H = self.acq_start_bins_per_period if self.searching_fast else self.acq_bins_per_period
+        self._acq_windows += 1
+        if not self._acq_queue or H != self._acq_h:
+            self._acq_h = H
+            self._acq_queue = self._subranges(H)
             self._acq_pos_i = 0
             self._acq_tick = 0
         n = len(self._acq_queue)
@@ -641,9 +668,9 @@ class PnSounder:
                 break
             d = lo + j
             if d - lo <= 1 and lo > -self.max_bin:
-                nb = (max(-self.max_bin, lo - self.acq_bins_per_period), lo - 1)
+                nb = (max(-self.max_bin, lo - H), lo - 1)
             elif hi - d <= 1 and hi < self.max_bin:
-                nb = (hi + 1, min(self.max_bin, hi + self.acq_bins_per_period))
+                nb = (hi + 1, min(self.max_bin, hi + H))
             else:
                 break
             if nb in searched:
