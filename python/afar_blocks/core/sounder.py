@@ -13,30 +13,40 @@ root-raised cosine at unit DC gain (``firdes.root_raised_cosine(1, ...)``), so t
 one sample per chip *is* AERPAW's correlation vector ``c``.
 
 *Acquisition* (no lock yet): a search over carrier offset and code phase at once. The window's spectrum X is
-computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the
-coherent integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's
-spectrum over the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples
-apart, half a chip). All hypotheses of a sub-range are one batched FFT. The +-``max_cfo_hz`` range is split into
-sub-ranges searched in turn, one per window, starting at the last known offset, so that acquisition costs a
-few milliseconds per period instead of one big search; a peak at the edge of a sub-range (a strong signal's
-sidelobe) extends the search to the neighbour on the same window. About 1e6 cells are searched per window, so
-noise alone peaks near 11.6 dB above the mean correlation power: the few strongest cells above 10.5 dB are
-candidates; the best one is refined by a tracking step and believed at once if its refined post-correlation SNR
-clears 15 dB (noise never does), and otherwise the candidates are verified on the next window, on independent
-data, where only their own few cells are looked at (11 dB: a false lock about once in 1e4 windows of noise).
-This acquires in one or two windows down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the
-pilot is held down to ~ -25 dB. AERPAW's quality is within one standard deviation of its pure-noise value from
-about -20 dB down, so the lock outlasts the information AERPAW's reading carried.
+computed once; each carrier hypothesis d (an integer number of FFT bins, 1/T = 30.5 Hz apart, so that the coherent
+integration over the whole 32.76 ms period is kept) is a shift of X, multiplied by the template's spectrum over
+the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples apart, half a chip), in
+place, eight hypotheses per batch; the mean power of each row comes from Parseval. The +-``max_cfo_hz`` range is
+split into sub-ranges searched one per window, starting at the last known offset and alternating right and left of
+it. After a reset, the start-up search takes ``acq_start_bins_per_period`` (160) hypotheses per window, a sweep of
++-12 kHz in 5 windows, for ``acq_start_sweeps`` (2) sweeps; then, the pilot being absent, the steady search takes
+``acq_bins_per_period`` (16): what one core affords at 10x real time for as long as the pilot stays away (a sweep
+in 51 windows, 1.7 s). A sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period
+into sub-periods would not make it cheaper (the code spans the whole period, so each sub-period still needs all
+8192 lags, and the fewer carrier hypotheses are paid back in sub-periods). Once a lock was had, the known offset's
+own sub-range is searched every other window, so a pilot back after a fade is found again within two windows. A
+peak at the edge of a sub-range (a strong signal's leakage) extends the search to the neighbour on the same
+window. About 1.3e5 cells are searched per window (1.3e6 at start-up), so noise alone peaks near 10.7 dB (11.6)
+above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
+dB, is refined by a tracking step and believed at once if its refined post-correlation SNR clears 15 dB (noise
+never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
+own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
+at 11 dB (a false lock about once in 1e4 windows of noise). A lock is refined once more from where it stopped, so
+that its first reading is as good as the next. This acquires within two windows of the sweep reaching the pilot
+down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the pilot is held down to ~ -25 dB. AERPAW's
+quality is within one standard deviation of its pure-noise value from about -20 dB down, so the lock outlasts the
+information AERPAW's reading carried.
 
-*Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase
-drift from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward).
-Per window: the pilot is wiped off with the template at the predicted code phase, the wiped samples are
-summed over 80 blocks and the residual carrier offset is the peak of their periodogram within +-100 Hz
-(maximum likelihood, refined by Newton steps); the window is then de-rotated by the refined offset,
-transformed once (scipy FFT, complex64), multiplied by the template spectrum over the band, and the code phase
-is refined to a fraction of a sample by Newton's method on |r(tau)|^2, evaluated directly from the band
-spectrum (r, r', r'' as sums over the band). The correlation at one sample per chip, at the refined fractional
-phase, is a 4095-point inverse FFT of the band spectrum folded modulo the number of chips.
+*Tracking* (locked): the carrier and the code phase are predicted from the previous period (the code phase drift
+from a sample-clock offset, about 1.3 samples per period at 20 ppm, is measured and carried forward). Per window:
+the pilot is wiped off with the template at the predicted code phase, the wiped samples are summed over 80 blocks
+and the residual carrier offset is the peak of their periodogram within +-100 Hz (maximum likelihood, refined by
+Newton steps); the window is then de-rotated by the refined offset, transformed once (scipy FFT, complex64),
+multiplied by the template spectrum over the band, and the code phase is refined to a fraction of a sample by
+Newton's method on |r(tau)|^2, evaluated directly from the band spectrum (r, r', r'' as sums over the band),
+started at the prediction (after a miss or on a fresh lock, at the best point of a 4-per-chip lattice within +-8
+samples of it). The correlation at one sample per chip, at the refined fractional phase, is a 4095-point inverse
+FFT of the band spectrum folded modulo the number of chips.
 
 Readings (per window)
 ---------------------
@@ -114,26 +124,31 @@ class PnSounder:
     ``acq_threshold_db`` / ``confirm_threshold_db`` / ``strong_threshold_db`` (acquisition: candidate cells,
     their verification on the next window, immediate lock), ``acq_candidates`` (candidates per window),
     ``acq_bins_per_period`` (carrier hypotheses searched per window while acquiring: the cost knob),
+    ``acq_start_bins_per_period`` / ``acq_start_sweeps`` (the faster, costlier search after a reset),
     ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
     may move between two windows).
 
-    Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``;
-    ``locked``; ``last_info`` (diagnostics of the last window).
+    Counters: ``periods`` (windows seen), ``readings``, ``detections``, ``dropped_periods``, ``bad_samples``,
+    ``acq_steps`` (full refinement/verification steps while acquiring); ``locked``; ``acq_sweep_periods``
+    (windows per steady sweep of the carrier range), ``acq_start_windows``, ``searching_fast`` (the start-up
+    search is on); ``last_info`` (diagnostics of the last window).
     """
 
     def __init__(self, spec: PilotSpec = AFAR_PILOT, *, rx_gain_db: float = 0.0, max_cfo_hz: float = 12e3,
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 160, max_misses: int = 4, track_cfo_hz: float = 100.0):
+                 acq_bins_per_period: int = 16, acq_start_bins_per_period: int = 160, acq_start_sweeps: int = 2,
+                 max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
         if not 0 <= max_cfo_hz < spec.samp_rate / 4:
             raise ValueError(f"max_cfo_hz must be in [0, samp_rate/4), got {max_cfo_hz}")
         if not 0 <= max_bad_fraction < 0.5:
             raise ValueError(f"max_bad_fraction must be in [0, 0.5), got {max_bad_fraction}")
-        if acq_bins_per_period < 1 or max_misses < 0:
-            raise ValueError("acq_bins_per_period must be >= 1 and max_misses >= 0")
+        if acq_bins_per_period < 1 or acq_start_bins_per_period < 1 or acq_start_sweeps < 0 or max_misses < 0:
+            raise ValueError("acq_bins_per_period and acq_start_bins_per_period must be >= 1, "
+                             "acq_start_sweeps and max_misses >= 0")
         self.spec = spec
         self.rx_gain_db = float(rx_gain_db)
         self.max_cfo_hz = float(max_cfo_hz)
@@ -141,12 +156,17 @@ class PnSounder:
         self.detect_threshold = 10.0 ** (detect_threshold_db / 10.0)
         self.acq_threshold = 10.0 ** (acq_threshold_db / 10.0)
         self.acq_strong = 10.0 ** (13.0 / 10.0)  # a peak this strong is not noise (1e-3 per search of 1e6 cells)
+        self.refine_threshold = 10.0 ** (12.0 / 10.0)  # the best cell of a window is refined at once above this
+        self.gate_threshold = 10.0 ** (8.0 / 10.0)  # a pending candidate's own cells, before its verification
         self.confirm_threshold_db = float(confirm_threshold_db)
         self.strong_threshold_db = float(strong_threshold_db)
         self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
+        self.acq_start_bins_per_period = int(acq_start_bins_per_period)
+        self.acq_start_sweeps = int(acq_start_sweeps)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
+        self.track_radius = 2.0  # samples: how far the code phase may stray from its prediction while tracking
 
         L = self.L = spec.period_samples
         N = self.N = spec.chips
@@ -167,6 +187,7 @@ class PnSounder:
         self.band_idx = self.band_f % L  # positions in an L-point FFT
         self.Qc_band = np.conj(Q[self.band_idx]).astype(np.complex128)
         self.Qc_band64 = self.Qc_band.astype(np.complex64)
+        self._Q2_band = (np.abs(self.Qc_band) ** 2).astype(np.float32)
         self.omega = _TWO_PI * self.band_f / L  # rad per sample of lag
         # folding the band modulo the number of chips (for the 1 sample/chip correlation)
         fold = self.band_f % N
@@ -189,6 +210,12 @@ class PnSounder:
         self._pgram: dict = {}
         self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
         self._blk = L // nb
+        self._buf = np.empty(L, np.complex64)  # scratch for one window
+        # search scratch, reused (fresh megabyte arrays per call cost as much as the transforms on a busy machine)
+        self._bbuf = np.empty((self._CHUNK, self.M), np.complex64)
+        self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
+        self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
+        self._xc_half = self.bh + self.max_bin + 2
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -201,15 +228,19 @@ class PnSounder:
     def reset(self) -> None:
         """Forget the lock and the counters."""
         self.track: _Track | None = None
+        self._had_lock = False
         self.last_cfo_hz = 0.0
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
+        self._acq_windows = 0  # windows searched since the reset
+        self._acq_h = 0  # hypotheses per window of the current queue
         self._pending: list[tuple[float, float]] = []
         self.periods = 0
         self.readings = 0
         self.detections = 0
         self.dropped_periods = 0
         self.bad_samples = 0
+        self.acq_steps = 0  # full refinement/verification steps run while acquiring (the costly part on noise)
         self.last_info: dict = {}
 
     @property
@@ -219,6 +250,26 @@ class PnSounder:
     @property
     def period_samples(self) -> int:
         return self.L
+
+    @property
+    def acq_sweep_periods(self) -> int:
+        """Windows one sweep of the whole carrier range takes while acquiring (sub-ranges of
+        ``acq_bins_per_period`` hypotheses, one per window): a pilot is found within this many windows, plus
+        one for its verification. Once a lock was had, the known carrier's own sub-range takes every other
+        window (found again within two), and the rest of the sweep twice as long."""
+        return len(self._subranges(self.acq_bins_per_period))
+
+    @property
+    def searching_fast(self) -> bool:
+        """True while the next window, if searched, gets the start-up search."""
+        return self.track is None and not self._had_lock and self._acq_windows < self.acq_start_windows
+
+    @property
+    def acq_start_windows(self) -> int:
+        """Windows of the start-up search after a reset, before any lock: ``acq_start_sweeps`` sweeps of
+        ``acq_start_bins_per_period`` hypotheses per window (a pilot present from the start is found within
+        one such sweep, 5 windows by default), at about 3x the cost of a window of the steady search."""
+        return self.acq_start_sweeps * len(self._subranges(self.acq_start_bins_per_period))
 
     def shift(self, samples: float) -> None:
         """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
@@ -260,7 +311,11 @@ class PnSounder:
         good = 1.0 - n_bad / self.L
         with np.errstate(all="ignore"):
             if self.track is not None:
-                res = self._track_step(x, self.track.cfo_hz, self._predict_delay(), 8.0, good)
+                # a fresh lock or a missed window: look +-8 samples around the prediction (a lattice first);
+                # otherwise the prediction (drift carried forward) is within a sample: Newton from it directly
+                tr = self.track
+                radius = 8.0 if (tr.misses or tr.n_fixes < 3) else self.track_radius
+                res = self._track_step(x, tr.cfo_hz, self._predict_delay(), radius, good)
                 if res["detected"]:
                     self._update_track(res)
                 else:
@@ -422,13 +477,17 @@ class PnSounder:
         # 1. residual carrier: the pilot wiped off at the predicted code phase, de-rotated by the predicted
         #    carrier block-wise (the in-block rotation is the same for every block: one matrix-vector product)
         w = -_TWO_PI * cfo_pred / fs
-        xq = x * np.roll(self.q, int(round(delay_pred)) % L)
+        sh = int(round(delay_pred)) % L
+        xq = self._buf  # x * roll(q, sh), without making the rolled template
+        np.multiply(x[sh:], self.q[:L - sh], out=xq[sh:])
+        np.multiply(x[:sh], self.q[L - sh:], out=xq[:sh])
         z = (xq.reshape(nb, blk) @ _geom(0.0, w, blk, np.complex64)).astype(np.complex128)
         z *= _geom(0.0, w * blk, nb)
         nu, _ = self._periodogram_cfo(z, self.track_cfo_hz)
         cfo = cfo_pred + nu
         # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
-        X = sfft.fft(x * _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), workers=1)
+        np.multiply(x, _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), out=xq)
+        X = sfft.fft(xq, workers=1)
         R = X[self.band_idx].astype(np.complex128) * self.Qc_band
         return self._measure(R, delay_pred, radius, good, cfo)
 
@@ -470,9 +529,9 @@ class PnSounder:
                 "cfo_hz": cfo, "delay": tau, "snr_db": snr_db, "rss_dbfs": rss_dbfs, "c": c}
 
     # -- acquisition
-    def _subranges(self) -> list[tuple[int, int]]:
+    def _subranges(self, H: int) -> list[tuple[int, int]]:
         """Carrier hypotheses (in bins) split into sub-ranges, nearest to the last known offset first."""
-        D, H = self.max_bin, self.acq_bins_per_period
+        D = self.max_bin
         centre = int(round(self.last_cfo_hz / self.df))
         centre = max(-D, min(D, centre))
         lo0 = max(-D, centre - H // 2)
@@ -488,33 +547,75 @@ class PnSounder:
                 left -= H
         return out
 
-    def _search(self, X: np.ndarray, lo: int, hi: int):
-        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid). Per hypothesis: the
-        peak over the mean correlation power of its lags, and the lag of that peak (samples)."""
-        L, W, M, bh = self.L, self.W, self.M, self.bh
+    _CHUNK = 8  # hypotheses per batched inverse FFT (8 rows of 64 kB: in cache from fill to power)
+
+    def _search_power(self, X: np.ndarray, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid): (p, scale), p the H x M
+        |r|^2 (float32, a view of a buffer reused by the next call), scale per row 1 / the mean over the lags,
+        from Parseval (sum over the lags of |r|^2 = sum over the band of |X Q*|^2 / M), so that each row costs
+        one in-place M-point inverse FFT and one pass for |r|^2."""
+        W, M, bh = self.W, self.M, self.bh
         H = hi - lo + 1
-        idx = (self.band_f[0] + lo + np.arange(W + H - 1)) % L
-        view = np.lib.stride_tricks.sliding_window_view(X[idx], W)[:H]
-        ratios = np.empty(H)
-        lags = np.empty(H)
-        chunk = 32
-        B = np.empty((min(chunk, H), M), dtype=np.complex64)
-        for s in range(0, H, chunk):
-            v = view[s:s + chunk]
+        a = self._xc_half + self.band_f[0] + lo
+        Xs = X[a:a + W + H - 1]  # X is the centred spectrum (see _centred): the rows are views of one slice
+        view = np.lib.stride_tricks.as_strided(Xs, shape=(H, W), strides=(Xs.strides[0], Xs.strides[0]),
+                                               writeable=False)
+        ax2 = Xs.real ** 2 + Xs.imag ** 2
+        energy = np.correlate(ax2, self._Q2_band, "valid")  # sum over the band of |X Q*|^2, per row
+        scale = (float(M) * M) / np.maximum(energy.astype(np.float64), 1e-30)
+        if self._pbuf.shape[0] < H:
+            self._pbuf = np.empty((H, M), np.float32)
+        out = self._pbuf[:H]
+        B, tmp = self._bbuf, self._tbuf
+        for s in range(0, H, self._CHUNK):
+            v = view[s:s + self._CHUNK]
             n = v.shape[0]
             Bv = B[:n]
             Bv[:, bh + 1:M - bh] = 0
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
-            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)
-            p = F.real ** 2
-            p += F.imag ** 2
-            am = np.argmax(p, axis=1)
-            ratios[s:s + n] = p[np.arange(n), am] * M / np.maximum(p.sum(axis=1), 1e-30)
-            lags[s:s + n] = am * self.acq_lag_step
-        return ratios, lags
+            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)  # in place in the buffer
+            p = out[s:s + n]
+            np.multiply(F.real, F.real, out=p)
+            np.multiply(F.imag, F.imag, out=tmp[:n])
+            p += tmp[:n]
+        return out, scale
 
-    def _locked(self, res: dict, ratio: float) -> dict:
+    def _search(self, X: np.ndarray, lo: int, hi: int):
+        """Per hypothesis lo..hi: the peak over the mean correlation power of its lags, and the lag of that peak
+        (samples)."""
+        p, scale = self._search_power(X, lo, hi)
+        am = np.argmax(p, axis=1)
+        return p[np.arange(p.shape[0]), am] * scale, am * self.acq_lag_step
+
+    def _centred(self, X: np.ndarray) -> np.ndarray:
+        """The bins -K..K of an L-point spectrum as one contiguous array (K = band half-width + carrier range +
+        the two bins the search and the gate look beyond it): every search row is then a slice of it."""
+        K = self._xc_half
+        return np.concatenate((X[self.L - K:], X[:K + 1]))
+
+    def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
+        """A candidate of the previous window, looked at on this one before the full verification: its own
+        cells only (the nearest carrier bin and its two neighbours, lags within +-2 grid steps, which holds the
+        code phase drift of 20 ppm many times over), at least ``gate_threshold`` over the mean. On noise a
+        window's 45 cells (3 candidates) pass 8 dB about once in 12 windows, so the full step runs rarely;
+        a candidate that is a pilot at the acquisition threshold passes almost always."""
+        d0 = max(-self.max_bin, min(self.max_bin, int(round(cfo / self.df))))
+        m0 = int(round(tau / self.acq_lag_step))
+        p, scale = self._search_power(X, d0 - 1, d0 + 1)
+        cols = (m0 + np.arange(-2, 3)) % self.M
+        return bool((p[:, cols].max(axis=1) * scale).max() >= self.gate_threshold)
+
+    def _locked(self, x: np.ndarray, res: dict, good: float, ratio: float) -> dict:
+        # A candidate refined from a cell a few bins off (a strong pilot's leakage into the next sub-range) may
+        # stop short of the carrier (its periodogram spans +-track_cfo_hz): refine again from where it stopped,
+        # so that the first reading of a lock is as good as the ones that follow.
+        for _ in range(2):
+            res2 = self._track_step(x, res["cfo_hz"], res["delay"], self.track_radius, good)
+            if not res2["detected"] or res2["stat_db"] < res["stat_db"] + 0.1:
+                break
+            res = res2
+        self._had_lock = True
         self.track = _Track(cfo_hz=res["cfo_hz"], delay=res["delay"])
         self.track.n_fixes = 1
         self.last_cfo_hz = res["cfo_hz"]
@@ -525,39 +626,58 @@ class PnSounder:
 
     def _acquire(self, x: np.ndarray, good: float) -> dict:
         # candidates of the previous window, verified on this one
+        X = sfft.fft(x, workers=1)
+        Xc = self._centred(X)
         pending, self._pending = self._pending, []
         for cfo, tau in pending:
+            if not self._gate(Xc, cfo, tau):
+                continue
+            self.acq_steps += 1
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
-                return self._locked(res, 0.0)
-        X = sfft.fft(x, workers=1)
-        if not self._acq_queue:
-            self._acq_queue = self._subranges()
+                return self._locked(x, res, good, 0.0)
+        # the start-up search (wide sub-ranges, a few sweeps) until the steady one (narrow, cheap) takes over
+        H = self.acq_start_bins_per_period if self.searching_fast else self.acq_bins_per_period
+        self._acq_windows += 1
+        if not self._acq_queue or H != self._acq_h:
+            self._acq_h = H
+            self._acq_queue = self._subranges(H)
             self._acq_pos_i = 0
+            self._acq_tick = 0
         n = len(self._acq_queue)
-        i = self._acq_pos_i % n
+        if self._had_lock and n > 1:
+            # the carrier was known: its own sub-range (the first) every other window, the sweep in between,
+            # so that a pilot back after a fade is found within two windows however long it was away
+            if self._acq_tick % 2 == 0:
+                i = 0
+            else:
+                i = 1 + self._acq_pos_i % (n - 1)
+                self._acq_pos_i += 1
+        else:
+            i = self._acq_pos_i % n
+            self._acq_pos_i = (i + 1) % n
+        self._acq_tick += 1
         lo, hi = self._acq_queue[i]
-        self._acq_pos_i = (i + 1) % n
-        r, g = self._search(X, lo, hi)
+        r, g = self._search(Xc, lo, hi)
         bins, ratios, lags = [np.arange(lo, hi + 1)], [r], [g]
         searched = {(lo, hi)}
         # a strong peak at the edge of the sub-range may be the Doppler sidelobe of a pilot next door: look there
         for _ in range(n):
             j = int(np.argmax(r))
-            if r[j] < self.acq_strong:
+            if r[j] < self.refine_threshold:
                 break
             d = lo + j
             if d - lo <= 1 and lo > -self.max_bin:
-                nb = (max(-self.max_bin, lo - self.acq_bins_per_period), lo - 1)
+                nb = (max(-self.max_bin, lo - H), lo - 1)
             elif hi - d <= 1 and hi < self.max_bin:
-                nb = (hi + 1, min(self.max_bin, hi + self.acq_bins_per_period))
+                nb = (hi + 1, min(self.max_bin, hi + H))
             else:
                 break
             if nb in searched:
                 break
             searched.add(nb)
             lo, hi = nb
-            r, g = self._search(X, lo, hi)
+            r, g = self._search(Xc, lo, hi)
             bins.append(np.arange(lo, hi + 1))
             ratios.append(r)
             lags.append(g)
@@ -573,15 +693,17 @@ class PnSounder:
             if ratios[k] < self.acq_threshold or len(picked) >= self.acq_candidates:
                 break
             d, tau = int(bins[k]), float(lags[k])
-            if any(abs(d - d2) <= 1 and abs(_wrap(tau - t2, self.L)) <= 2 * self.acq_lag_step for d2, t2 in picked):
+            if any(abs(d - d2) <= 1 and abs(_wrap(tau - t2, self.L)) <= 2 * self.acq_lag_step for d2, t2, _ in picked):
                 continue
-            picked.append((d, tau))
+            picked.append((d, tau, float(ratios[k])))
         self._pending = []
-        for n_c, (d, tau) in enumerate(picked):
-            if n_c == 0:
+        for n_c, (d, tau, ratio) in enumerate(picked):
+            if n_c == 0 and ratio >= self.refine_threshold:
+                # strong enough to be worth refining now (noise gets here about once in 60 windows)
+                self.acq_steps += 1
                 res = self._track_step(x, d * self.df, tau, self.acq_lag_step, good)
                 if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
-                    return self._locked(res, best)
+                    return self._locked(x, res, good, best)
                 self._pending.append((res["cfo_hz"], res["delay"]))
             else:
                 self._pending.append((d * self.df, tau))
