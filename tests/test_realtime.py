@@ -230,3 +230,28 @@ def test_sounder_readings_after_gaps_are_timed_right_and_never_span_one():
             j += 1
     # the lock survived the gaps: the code phase prediction moved with them, so every reading has the pilot
     assert sum(math.isnan(g["snr_db"]) for g in got) <= 6  # at most the first acquisition
+
+
+def test_generators_file_and_pilot(tmp_path):
+    """The file generator plays a cfile in a loop (skip moves through it); the pilot generator's noise has unit
+    power and its pilot the power Ec/N0 / samples per chip asks (DESIGN.md: Ec/N0 = S/N_total x 16); over 20
+    periods the measured powers are within a few % (the noise estimate's relative error is 1/sqrt(N))."""
+    from afar_blocks.core.realtime import FileGenerator
+    from afar_blocks.realtime_source import make_generator
+    data = (np.arange(10) + 1j * np.arange(10)).astype(np.complex64)
+    data.tofile(tmp_path / "x.cfile")
+    g = FileGenerator(tmp_path / "x.cfile")
+    assert np.array_equal(g(25), np.r_[data, data, data[:5]])
+    g.skip(7)
+    assert np.array_equal(g(3), data[2:5])
+    with pytest.raises(ValueError, match="needs a path"):
+        make_generator("file", FS)
+    with pytest.raises(ValueError, match="unknown kind"):
+        make_generator("sine", FS)
+    p = PilotGenerator(ecn0_db=0.0, seed=1)
+    x = p(20 * L)
+    clean = PilotGenerator(ecn0_db=None)
+    s_unit = np.mean(np.abs(clean(20 * L)) ** 2)
+    s = s_unit * p.amp ** 2
+    assert s == pytest.approx(1 / AFAR_PILOT.samples_per_chip, rel=1e-3)  # (the filter start-up aside)
+    assert np.mean(np.abs(x) ** 2) == pytest.approx(1 + s, rel=0.01)
