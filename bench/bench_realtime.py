@@ -4,8 +4,9 @@ producer that does not wait and dropped (as a B210 overflows) when the sounder, 
 fall behind. Target: zero samples lost over a whole 10-minute mission, also with the rover far outside the drone
 box (the pilot absent for minutes: the sounder's slowest regime), each reading's time within one PN period.
 
-    .venv/bin/python bench/bench_realtime.py [--out out/bench] [--minutes 10] [--scenario inside|far|both]
+    .venv/bin/python bench/bench_realtime.py [--out out/bench] [--minutes 10] [--scenario inside|far|both|none]
 
+First the twin's IQ synthesis as the producer thread runs it (CPU time, against real time: 2 Msps).
 Per scenario: overflows, samples lost (dropped by the ring) and skipped (the twin itself late), readings against
 the PN periods delivered, reading latency (the mission clock when a reading arrives less its time t: p50/p99/max),
 and the CPU the mission used (the app and its sounder process: getrusage of the children, in cores = CPU s / wall
@@ -100,16 +101,47 @@ def run_one(name, minutes, out_root):
     return r
 
 
+def twin_speed(seconds=20.0, chunk=16384):
+    """The IQ twin's synthesis as the realtime producer thread runs it (chunks of 16384, the channel following a
+    vehicle's true state), in CPU time of this thread: Msps and x real time (the baseline: 2 Msps), rover near
+    (pilot present) and far (absent)."""
+    sys.path.insert(0, str(REPO / "python"))
+    from afar_blocks.core.clock import SimClock
+    from afar_blocks.sim.twin_iq import IqTwin
+    from afar_blocks.sim.vehicle import VehicleSim
+    veh = VehicleSim("tcp:127.0.0.1:0", clock=SimClock(0.0), seed=1)
+    for _ in range(200):
+        veh.step()
+    out = {}
+    for name, rover in (("near", (35.72806709, -78.69730398)), ("far", (35.7360, -78.6900))):
+        tw = IqTwin(*rover, seed=1, truth=veh.state_at)
+        tw.generate(chunk)
+        n, c0, w0 = 0, time.thread_time(), time.perf_counter()
+        while n < seconds * FS:
+            tw.generate(chunk)
+            n += chunk
+        cpu, wall = time.thread_time() - c0, time.perf_counter() - w0
+        out[name] = {"samples": n, "cpu_s": cpu, "wall_s": wall, "msps_cpu": n / cpu / 1e6,
+                     "x_real_time_cpu": n / cpu / FS, "core_fraction_at_1x": cpu / (n / FS)}
+        print(f"  IQ twin synthesis ({name} rover, chunks of {chunk}): {n / cpu / 1e6:.2f} Msps on one core (CPU time; wall "
+              f"{n / wall / 1e6:.2f}), x{n / cpu / FS:.1f} the real-time baseline of 2 Msps: "
+              f"{100 * cpu / (n / FS):.0f} % of a core at 1x", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=str(REPO / "out" / "bench"))
     p.add_argument("--minutes", type=float, default=10.0, help="search length of each mission (default 10)")
-    p.add_argument("--scenario", choices=("inside", "far", "both"), default="both")
+    p.add_argument("--scenario", choices=("inside", "far", "both", "none"), default="both",
+                   help="which missions to fly ('none': only the twin's synthesis speed)")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    names = ["inside", "far"] if a.scenario == "both" else [a.scenario]
+    names = {"both": ["inside", "far"], "none": []}.get(a.scenario, [a.scenario])
     results = []
+    print("bench_realtime: the twin's synthesis in the producer thread", flush=True)
+    twin = {f"chunk_{c}": twin_speed(chunk=c) for c in (65536, 16384)}
     with tempfile.TemporaryDirectory(prefix="afar-rt-bench-") as tmp:
         for n in names:
             print(f"bench_realtime: {n}: a {a.minutes:g}-minute mission on the wall clock ...", flush=True)
@@ -132,9 +164,10 @@ def main(argv=None) -> int:
                   f"{os.cpu_count()} cores; marks {r['marks']}", flush=True)
     doc = {"bench": "realtime", "minutes": a.minutes, "commit": _git("rev-parse", "--short", "HEAD"),
            "branch": _git("rev-parse", "--abbrev-ref", "HEAD"), "cpu_count": os.cpu_count(),
-           "unix_time": time.time(), "results": results}
-    (out / "realtime.json").write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out / 'realtime.json'}")
+           "unix_time": time.time(), "twin_synthesis": twin, "load_avg": os.getloadavg()[0],
+           "results": results}
+    (out / ("realtime.json" if names else "realtime_twin.json")).write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {out / ('realtime.json' if names else 'realtime_twin.json')}")
     return 0 if all(r.get("lost_samples") == 0 and r.get("late_samples") == 0 for r in results) else 1
 
 

@@ -54,6 +54,9 @@ from ..pmtutil import from_pmt, register_port_handlers
 SAMP_RATE = 2e6
 TWIN_CHUNK = 65536          # samples per twin work call (32.8 ms): full chunks are 2x faster than GNU Radio's
 #                             default buffer-sized ones; the clock's step stays well under the 100 ms telemetry
+RT_CHUNK = 65536            # samples per twin call on the wall clock (32.8 ms): the twin's cost per chunk is
+#                             half fixed (the channel at the knots, the vehicle's state), so 65536 costs 12..17 %
+#                             of a core at 1x where 16384 costs 20..24 % (bench/bench_realtime.py)
 PUBLISH_TOPICS = ("status", "sample", "estimate", "map", "telemetry", "target")
 
 
@@ -368,7 +371,7 @@ class IqMission(gr.top_block):
             self.twin.set_time(t)
             return t
         self.source = realtime_source(samp_rate=SAMP_RATE, generator=self.twin.generate, skip=self.twin.skip,
-                                      epoch=epoch, buffer_s=self.buffer_s, chunk=16384, print_overflows=True,
+                                      epoch=epoch, buffer_s=self.buffer_s, chunk=RT_CHUNK, print_overflows=True,
                                       on_gap=self._on_gap)
 
     def _on_gap(self, gap):
