@@ -244,10 +244,11 @@ def _run_vector(x, tags=(), **kw):
     return [from_pmt(dbg.get_message(i)) for i in range(dbg.num_messages())], np.array(ps.data()), snd
 
 
-def _noisy_pilot(n_periods, snr_db=10.0, cfo_hz=800.0, seed=2):
+def _noisy_pilot(n_periods, snr_db=10.0, cfo_hz=800.0, seed=2, start=0):
+    """The pilot (from sample ``start`` of the stream) at carrier ``cfo_hz`` in white noise at Ec/N0 snr_db."""
     rng = np.random.default_rng(seed)
     n = n_periods * L
-    x = AFAR_PILOT.stream(n).astype(np.complex128) * np.exp(2j * np.pi * cfo_hz / FS * np.arange(n))
+    x = AFAR_PILOT.stream(n, start).astype(np.complex128) * np.exp(2j * np.pi * cfo_hz / FS * np.arange(n))
     nv = math.sqrt(pilot_power() * SPS / 10 ** (snr_db / 10))
     return x + nv * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / math.sqrt(2)
 
@@ -312,3 +313,88 @@ def test_core_refuses_bad_parameters():
         PnSounder(max_cfo_hz=1e6)
     with pytest.raises(TypeError):
         PnSounder("not a spec")
+
+
+# ---------------------------------------------------------------- the regimes (core only: numpy signals, fast)
+def _first_fix(snd, x, cfo_hz, tol_hz=50.0):
+    """Windows of x through the core: index of the first calibrated reading, and the number of calibrated
+    readings with a wrong carrier (false locks)."""
+    first, wrong = None, 0
+    for k in range(x.size // L):
+        r = snd.process_period(x[k * L:(k + 1) * L], k)
+        if r is not None and not math.isnan(r["cfo_hz"]):
+            if abs(r["cfo_hz"] - cfo_hz) > tol_hz:
+                wrong += 1
+            elif first is None:
+                first = k
+    return first, wrong
+
+
+def _noise_windows(snd, n, seed, sigma=0.3):
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        x = (sigma * (rng.standard_normal(L) + 1j * rng.standard_normal(L))).astype(np.complex64)
+        out.append(snd.process_period(x, k))
+    return out
+
+
+def test_noise_never_locks_and_is_cheap():
+    """Pure noise, 300 windows (the start-up search, then the steady one): no calibrated reading (a false lock
+    is ~1e-4 per window: P(any in 300) ~ 3 %), and the costly full verification runs on few windows: a pending
+    candidate must first pass 8 dB on its own 45 cells (P ~ 45 exp(-6.3) = 8 % of windows at most) and the best
+    cell is refined at once only above 12 dB (P ~ 1.3e5 exp(-15.8) = 2 % per steady window, 17 % per start-up
+    window): ~10 % expected, 20 % is a 4-sigma bound for 300 windows."""
+    snd = PnSounder()
+    r = _noise_windows(snd, 300, seed=5)
+    assert all(x is not None and math.isnan(x["snr_db"]) and math.isnan(x["cfo_hz"]) for x in r)
+    assert not snd.locked and snd.detections == 0
+    assert snd.acq_steps <= 0.20 * len(r), snd.acq_steps
+
+
+@pytest.mark.parametrize("after_noise", [False, True])
+def test_acquires_at_minus_21_db(after_noise):
+    """Ec/N0 = -21 dB: post-correlation SNR 15.1 dB over the 4095 chips, less the grid losses (half a bin of
+    carrier: up to 3.9 dB, a quarter chip of lag: up to 1.4 dB) against the 10.5 dB candidate threshold. Over
+    20 random pilots (carrier in the first sub-range, random code phase and fractional bin), present from the
+    start (the start-up search) or after the start-up search has given way to the steady one: measured 19 or 20
+    of 20 found within 2 windows (before the steady search existed: 18 of 20); >= 16 of 20 demanded, and no
+    reading with a wrong carrier."""
+    found = 0
+    for trial in range(20):
+        rng = np.random.default_rng(100 + trial)
+        cfo = float(rng.uniform(-200.0, 200.0))
+        snd = PnSounder()
+        if after_noise:
+            _noise_windows(snd, snd.acq_start_windows, seed=300 + trial, sigma=math.sqrt(pilot_power() * SPS / 2))
+        x = _noisy_pilot(4, snr_db=-21.0, cfo_hz=cfo, seed=200 + trial, start=int(rng.integers(0, L)))
+        first, wrong = _first_fix(snd, x, cfo)
+        assert wrong == 0
+        found += first is not None and first <= 2
+    assert found >= 16, found
+
+
+def test_acquisition_latency_bounded_by_the_sweep():
+    """The pilot appears at the far end of the carrier range (+11.9 kHz, Ec/N0 0 dB) once the start-up search
+    is over: it is found by the time the steady sweep gets there, within acq_sweep_periods + 1 windows, and not
+    by luck long before (its sub-range comes last but one; a strong pilot is chased from the edge of a
+    neighbouring sub-range, a few windows early at most)."""
+    snd = PnSounder()
+    _noise_windows(snd, snd.acq_start_windows, seed=9, sigma=math.sqrt(pilot_power() * SPS / 2))
+    n = snd.acq_sweep_periods + 2
+    first, wrong = _first_fix(snd, _noisy_pilot(n, snr_db=0.0, cfo_hz=11900.0, seed=9, start=777), 11900.0)
+    assert wrong == 0 and first is not None
+    assert snd.acq_sweep_periods - 8 <= first <= snd.acq_sweep_periods + 1, first
+
+
+def test_reacquisition_near_the_known_offset_is_fast():
+    """Locked at 7 kHz, the pilot vanishes for 20 windows (lock lost after max_misses), then returns: the
+    search starts at the last known carrier, so it is back within 2 windows, not a sweep later."""
+    cfo = 7000.0
+    snd = PnSounder()
+    first, _ = _first_fix(snd, _noisy_pilot(8, snr_db=0.0, cfo_hz=cfo, seed=4), cfo)
+    assert first is not None and snd.locked
+    _noise_windows(snd, 20, seed=6, sigma=math.sqrt(pilot_power() * SPS / 2))
+    assert not snd.locked
+    again, wrong = _first_fix(snd, _noisy_pilot(6, snr_db=-10.0, cfo_hz=cfo, seed=8, start=12345), cfo)
+    assert wrong == 0 and again is not None and again <= 2, again

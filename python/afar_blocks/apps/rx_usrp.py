@@ -9,8 +9,10 @@
 Every PN period (32.76 ms) gives one reading, printed on stdout (unless --quiet), appended to --csv, and
 published as JSON on a ZMQ PUB socket (topic ``meas``, loopback unless --allow-remote) with --publish. The
 USRP's clock is set to the host's UNIX time at start, so the readings' ``t`` (from the rx_time tags) is UNIX time.
-Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0): the flowgraph stopped and waited for, the CSV and the mission's
-files flushed and closed.
+The USRP's overflows (an rx_time tag after lost samples; UHD prints "O") are counted by the sounder, said on
+stderr as they come (the samples lost, the total so far), in the mission log (``overflow`` records) and in the
+last line. Ctrl-C, SIGTERM and SIGHUP stop cleanly (exit 0): the flowgraph stopped and waited for, the CSV and
+the mission's files flushed and closed.
 
 The mission (``--autopilot CONNECTION``, the flight controller's MAVLink: a serial device, ``udpin:...`` or
 ``tcp:...``): the readings go through sample_filter to mission_control, which flies the drone through
@@ -168,7 +170,22 @@ def _main(options, flowgraph, stop) -> int:
         return 1
     print(f"{PROG}: receiving at {options.freq / 1e9:.6f} GHz, {options.samp_rate:g} S/s, gain {options.gain:g} dB"
           f"{'; publishing on ' + tb.publisher.endpoint if tb.publisher else ''}; Ctrl-C stops", file=sys.stderr)
-    progress = None
+    snd = tb.sounder
+    reported = [0]
+
+    def overflows():
+        """New gaps in the stream (from the sounder's rx_time tags): a line each, and a log record."""
+        gaps = snd.gap_list() if hasattr(snd, "gap_list") else []
+        total = snd.overflows() if hasattr(snd, "overflows") else 0
+        new = gaps[max(0, len(gaps) - (total - reported[0])):] if total > reported[0] else []
+        reported[0] = total
+        for g in new:
+            print(f"{PROG}: overflow: {g['lost_samples']} samples ({g['gap_s'] * 1e3:.1f} ms) lost, stream resumed "
+                  f"at t={g['t']:.6f} ({total} overflows, {snd.lost_samples()} samples lost so far)", file=sys.stderr)
+            if tb.mission is not None:
+                tb.recorder.write({"kind": "overflow", "t": g["t"], "lost_samples": g["lost_samples"],
+                                   "overflows": total, "lost_total": snd.lost_samples()})
+    progress = overflows
     if tb.mission is not None:
         ch = tb.mission
         print(f"{PROG}: mission ({options.preset}) with the autopilot at {options.autopilot}"
@@ -177,6 +194,7 @@ def _main(options, flowgraph, stop) -> int:
 
         def progress():
             from .plots import plot_map
+            overflows()
             while not tb.events.empty():
                 kind, msg = tb.events.get_nowait()
                 if kind in ("target", "command") and options.dry_run:
@@ -195,6 +213,7 @@ def _main(options, flowgraph, stop) -> int:
                 print(f"{PROG}: the mission is complete (landed, every estimate given): stopping", file=sys.stderr)
     until = None if tb.mission is None else (lambda: tb.mission.mission.done)
     run(tb, duration=options.duration, progress=progress, every=0.5, stop=stop, until=until)
+    overflows()
     tb.readings.close()
     if tb.mission is not None:
         from .plots import plot_map
@@ -208,7 +227,8 @@ def _main(options, flowgraph, stop) -> int:
               f"{', '.join(e['mark'] for e in res['marks']) or 'none'}; files in {res['out']}", file=sys.stderr)
     s = tb.sounder
     print(f"{PROG}: {tb.readings.count} readings ({tb.readings.detected} with the pilot), {s.bad_samples()} bad "
-          f"samples, {s.dropped_periods()} periods without a reading", file=sys.stderr)
+          f"samples, {s.dropped_periods()} periods without a reading, {getattr(s, 'overflows', int)()} overflows "
+          f"({getattr(s, 'lost_samples', int)()} samples lost)", file=sys.stderr)
     if stop:
         print(stopped_line(PROG, stop), file=sys.stderr)
     return 0
