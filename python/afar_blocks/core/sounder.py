@@ -176,6 +176,7 @@ class PnSounder:
         # Template: the chips through the RRC at unit DC gain (AERPAW's matched filter output per chip).
         q = dataclasses.replace(spec, amplitude=1.0).period.real.astype(np.float64) / sps
         self.q = q.astype(np.float32)
+        self._qc = q.astype(np.complex64)
         self.Eq = float(np.dot(q, q))
         Q = np.fft.fft(q)
         # The pilot's band: +-(1 + rolloff)/2 chip rate, in bins of 1/period (N bins per chip rate). The
@@ -300,7 +301,7 @@ class PnSounder:
         self.periods += 1
         x = np.asarray(x, dtype=np.complex64)
         n_bad = 0
-        if not math.isfinite(float(np.sum(x.view(np.float32), dtype=np.float64))):  # cheap test first
+        if not math.isfinite(float(np.sum(x.view(np.float32)))):  # cheap test first (NaN/inf, or a float32 overflow)
             finite = np.isfinite(x)
             n_bad = int(self.L - np.count_nonzero(finite))
         if n_bad:
@@ -479,8 +480,8 @@ class PnSounder:
         w = -_TWO_PI * cfo_pred / fs
         sh = int(round(delay_pred)) % L
         xq = self._buf  # x * roll(q, sh), without making the rolled template
-        np.multiply(x[sh:], self.q[:L - sh], out=xq[sh:])
-        np.multiply(x[:sh], self.q[L - sh:], out=xq[:sh])
+        np.multiply(x[sh:], self._qc[:L - sh], out=xq[sh:])  # (complex64 x complex64: no casting loop)
+        np.multiply(x[:sh], self._qc[L - sh:], out=xq[:sh])
         z = (xq.reshape(nb, blk) @ _geom(0.0, w, blk, np.complex64)).astype(np.complex128)
         z *= _geom(0.0, w * blk, nb)
         nu, _ = self._periodogram_cfo(z, self.track_cfo_hz)
