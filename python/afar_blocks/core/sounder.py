@@ -32,7 +32,7 @@ dB, is refined by a tracking step and believed at once if its refined post-corre
 never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
 own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
 at 11 dB (a false lock about once in 1000 windows of noise: measured 2 in 2000, bench_sounder.py --mc; the search
-before the gate, on the same noise: one in its first 569). A lock is refined once more from where it stopped, so
+before the gate, on the same noise: 2 in its first 1873). A lock is refined once more from where it stopped, so
 that its first reading is as good as the next. This acquires within two windows of the sweep reaching the pilot
 down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the pilot is held down to ~ -25 dB. AERPAW's
 quality is within one standard deviation of its pure-noise value from about -20 dB down, so the lock outlasts the
