@@ -31,7 +31,8 @@ above the mean correlation power: the few strongest cells above 10.5 dB are cand
 dB, is refined by a tracking step and believed at once if its refined post-correlation SNR clears 15 dB (noise
 never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
 own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
-at 11 dB (a false lock about once in 1e4 windows of noise). A lock is refined once more from where it stopped, so
+at 11 dB (a false lock about once in 1000 windows of noise: measured 2 in 2000, bench_sounder.py --mc; the search
+before the gate, on the same noise: 2 in its first 1873). A lock is refined once more from where it stopped, so
 that its first reading is as good as the next. This acquires within two windows of the sweep reaching the pilot
 down to Ec/N0 ~ -21 dB (post-correlation SNR ~15 dB); once locked, the pilot is held down to ~ -25 dB. AERPAW's
 quality is within one standard deviation of its pure-noise value from about -20 dB down, so the lock outlasts the
@@ -176,6 +177,7 @@ class PnSounder:
         # Template: the chips through the RRC at unit DC gain (AERPAW's matched filter output per chip).
         q = dataclasses.replace(spec, amplitude=1.0).period.real.astype(np.float64) / sps
         self.q = q.astype(np.float32)
+        self._qc = q.astype(np.complex64)
         self.Eq = float(np.dot(q, q))
         Q = np.fft.fft(q)
         # The pilot's band: +-(1 + rolloff)/2 chip rate, in bins of 1/period (N bins per chip rate). The
@@ -300,7 +302,7 @@ class PnSounder:
         self.periods += 1
         x = np.asarray(x, dtype=np.complex64)
         n_bad = 0
-        if not math.isfinite(float(np.sum(x.view(np.float32), dtype=np.float64))):  # cheap test first
+        if not math.isfinite(float(np.sum(x.view(np.float32)))):  # cheap test first (NaN/inf, or a float32 overflow)
             finite = np.isfinite(x)
             n_bad = int(self.L - np.count_nonzero(finite))
         if n_bad:
@@ -479,8 +481,8 @@ class PnSounder:
         w = -_TWO_PI * cfo_pred / fs
         sh = int(round(delay_pred)) % L
         xq = self._buf  # x * roll(q, sh), without making the rolled template
-        np.multiply(x[sh:], self.q[:L - sh], out=xq[sh:])
-        np.multiply(x[:sh], self.q[L - sh:], out=xq[:sh])
+        np.multiply(x[sh:], self._qc[:L - sh], out=xq[sh:])  # (complex64 x complex64: no casting loop)
+        np.multiply(x[:sh], self._qc[L - sh:], out=xq[:sh])
         z = (xq.reshape(nb, blk) @ _geom(0.0, w, blk, np.complex64)).astype(np.complex128)
         z *= _geom(0.0, w * blk, nb)
         nu, _ = self._periodogram_cfo(z, self.track_cfo_hz)
