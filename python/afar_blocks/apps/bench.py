@@ -2,7 +2,8 @@
 
     afar_bench offline DIR -o RESULTS.json [--md RESULTS.md]
     afar_bench closed-loop --missions 100 -o RESULTS.json [--md RESULTS.md] [--cdf CDF.png] [--jobs 2]
-               [--strategies default,paper,lawnmower] [--iq-subset K]
+               [--strategies default,paper,lawnmower] [--iq-subset K] [--channel NAME|module:Class]
+               [--channel-params JSON] [--backend loky|dask --scheduler ADDRESS]
 
 ``offline``: every flight record in DIR (the CSV format of ../shared/data/afar-testbed, truth and takeoff from
 the ``*-flights.json`` / ``*-flight.json`` beside them) replayed through four estimators: ``max`` (the strongest
@@ -12,8 +13,10 @@ published GP on the hover samples) and ``default`` (ours), with the error at 180
 ``closed-loop``: N missions (fixed seeds) on the reading-level twin, the rover drawn uniformly in the rover box,
 each flown by every strategy; errors at the marks, and the Cramér-Rao bound along the path each strategy flew
 (log-distance model with the twin's exponent, shadowing std and correlation, on the measured samples up to
-the mark). Missions run in parallel over the machine's cores with joblib; ``--backend dask`` or ``ray`` (with
-``--scheduler``) sends them to a cluster through joblib's backends instead. ``--iq-subset K`` re-flies the
+the mark). Missions run in parallel over the machine's cores with joblib; ``--backend dask --scheduler ADDRESS``
+sends them to a dask.distributed cluster instead (one future per mission, a mission whose worker dies is run
+again elsewhere; same results for the same seeds). ``--channel NAME|module:Class`` (``--channel-params``) flies
+them on another channel model (``sim/channels``). ``--iq-subset K`` re-flies the
 first K missions of the default strategy on the IQ-level twin (pn_sounder in a real flowgraph) to show the
 reading-level results hold.
 
@@ -171,12 +174,16 @@ def _bound_at(res: dict, mark: float) -> float:
                          counts=counts, tx_h=bm["tx_h"], pattern=pattern)
 
 
-def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
+def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
+    """One mission of one strategy (the campaign's task, on this machine or on a cluster's worker):
+    deterministic for (seed, strategy, channel)."""
     from ..core.strategies import filter_preset_for, make_strategy
     from ..sim.runner import draw_rover, run_mission
     rover = draw_rover(seed)
+    cpu0 = time.process_time()
     res = run_mission(make_strategy(strategy), rover=rover, seed=seed, filter_preset=filter_preset_for(strategy),
-                      mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9})
+                      mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9},
+                      channel=channel)
     rows = []
     from ..core.mission import mark_name
     for mark in marks:
@@ -186,8 +193,115 @@ def _closed_one(seed: int, strategy: str, marks) -> list[dict]:
                      "sigma_m": m.get("sigma_m") if m else None, "error_m": m["error_m"] if m else None,
                      "crlb_m": _bound_at(res, mark), "rover_lat": rover[0], "rover_lon": rover[1],
                      "rover_in_drone_box": res["rover_in_drone_box"], "samples": res["filter_counts"]["samples"],
-                     "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings"})
+                     "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings",
+                     "channel": res["channel_model"], "cpu_s": time.process_time() - cpu0})
     return rows
+
+
+# ------------------------------------------------------------------------------------------------ campaigns
+RAY_DROPPED = ("--backend ray is not supported: Ray does not install here without replacing Debian's numpy "
+               "(see the README, 'Running a campaign on a cluster'); use --backend dask")
+
+
+def _channel_arg(args):
+    """The campaign's channel: --channel NAME|module:Class with --channel-params (JSON text or a JSON file),
+    as a config section {model: ..., parameters}; checked here (a bad name fails before any mission)."""
+    from ..sim.channels import make_channel
+    params = {}
+    if args.channel_params:
+        text = args.channel_params
+        if not text.lstrip().startswith("{"):
+            try:
+                text = Path(text).read_text()
+            except OSError as exc:
+                raise ValueError(f"--channel-params {args.channel_params}: {exc}") from exc
+        try:
+            params = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--channel-params: not JSON ({exc})") from exc
+        if not isinstance(params, dict):
+            raise ValueError("--channel-params: a JSON object of the model's parameters")
+    section = {"model": args.channel, **params}
+    make_channel(section, (100.0, 200.0), seed=0)  # raises ChannelError naming the model
+    return None if section == {"model": "afar"} else section
+
+
+class Progress:
+    """Missions done, rate and time left, on one line of a terminal (stderr), at most twice a second; silent
+    when stderr is not a terminal (logs, CI) or when disabled."""
+
+    def __init__(self, total: int, what: str = "tasks", *, enabled: bool = True, stream=None):
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = bool(enabled) and bool(getattr(self.stream, "isatty", lambda: False)())
+        self.total = int(total)
+        self.what = what
+        self.done = 0
+        self.t0 = time.monotonic()
+        self._last = -1.0
+
+    def line(self) -> str:
+        el = time.monotonic() - self.t0
+        rate = self.done / el if el > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else float("nan")
+        eta = "?" if not math.isfinite(left) else (f"{left / 60:.0f} min" if left >= 90 else f"{left:.0f} s")
+        return f"{self.done}/{self.total} {self.what}, {rate:.2f}/s, {eta} left"
+
+    def update(self, k: int = 1) -> None:
+        self.done += int(k)
+        now = time.monotonic()
+        if self.enabled and (now - self._last >= 0.5 or self.done >= self.total):
+            self._last = now
+            self.stream.write("\r" + self.line() + "\033[K")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\r" + self.line() + "\033[K\n")
+            self.stream.flush()
+
+
+def run_local(tasks, jobs: int, backend: str, progress: Progress) -> list:
+    """The tasks on this machine through joblib (loky processes or threads), in order; in blocks of a few
+    per worker so that the progress line moves (the workers are kept between blocks)."""
+    from joblib import Parallel, delayed
+    n_jobs = os.cpu_count() if jobs in (-1, 0) else max(1, int(jobs))
+    block = max(4 * n_jobs, 8)
+    out = []
+    with Parallel(n_jobs=n_jobs, backend=backend) as par:
+        for i in range(0, len(tasks), block):
+            part = tasks[i:i + block]
+            out += par(delayed(_closed_one)(*t) for t in part)
+            progress.update(len(part))
+    return out
+
+
+def run_on_dask(tasks, scheduler, progress: Progress, *, retries: int = 2) -> tuple[list, dict]:
+    """The tasks on a dask.distributed cluster (``scheduler``: its address, e.g. tcp://HEAD:8786; None: a local
+    cluster of this machine's cores). Each task is one future; a task whose worker dies is run again
+    elsewhere (the scheduler reschedules it, and ``retries`` covers the task itself failing), so no mission
+    is lost; results come back in the tasks' order, identical to a local run (each mission is deterministic
+    in its seed)."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError as exc:
+        raise ValueError(f"--backend dask needs dask.distributed ({exc}): Debian's python3-distributed, installed "
+                         "by scripts/setup.sh, on this machine and on every worker") from exc
+    client = Client(scheduler) if scheduler else Client(processes=True, threads_per_worker=1)
+    try:
+        info = client.scheduler_info()
+        workers = info.get("workers", {})
+        meta = {"backend": "dask", "scheduler": info.get("address"), "workers": len(workers),
+                "worker_threads": int(sum(w.get("nthreads", 1) for w in workers.values()))}
+        futs = [client.submit(_closed_one, *t, key=f"afar-mission-{t[0]}-{t[1]}-{i}", pure=False, retries=retries)
+                for i, t in enumerate(tasks)]
+        index = {f.key: i for i, f in enumerate(futs)}
+        out = [None] * len(futs)
+        for f in as_completed(futs):
+            out[index[f.key]] = f.result()
+            progress.update(1)
+        return out, meta
+    finally:
+        client.close()
 
 
 def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
@@ -217,7 +331,6 @@ def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
 
 
 def run_closed_loop(args) -> int:
-    from joblib import Parallel, delayed, parallel_backend
     marks = [float(m) for m in args.marks.split(",")]
     strategies = [s for s in args.strategies.split(",") if s]
     bad = [s for s in strategies if s not in STRATEGIES]
@@ -225,28 +338,18 @@ def run_closed_loop(args) -> int:
         print(f"afar_bench: unknown strategy {', '.join(bad)} (have {', '.join(STRATEGIES)})", file=sys.stderr)
         return 2
     seeds = list(range(args.seed0, args.seed0 + args.missions))
-    tasks = [(s, st) for s in seeds for st in strategies]
+    channel = _channel_arg(args)
+    tasks = [(s, st, marks, channel) for s in seeds for st in strategies]
+    progress = Progress(len(tasks), "missions", enabled=not args.quiet)
     t0 = time.perf_counter()
-    backend = {"loky": None}.get(args.backend, args.backend)
-    try:
-        if backend == "dask":
-            from dask.distributed import Client
-            client = Client(args.scheduler) if args.scheduler else Client()
-            print(f"afar_bench: running on {client}", file=sys.stderr)
-        elif backend == "ray":
-            import ray
-            from ray.util.joblib import register_ray
-            register_ray()
-            ray.init(address=args.scheduler or None)
-    except ImportError as exc:
-        pkg = "dask[distributed]" if backend == "dask" else "ray"
-        print(f"afar_bench: --backend {backend} needs {pkg} ({exc}); install it into .venv on this machine and "
-              f"on every worker: .venv/bin/pip install '{pkg}'", file=sys.stderr)
-        return 2
-    ctx = parallel_backend(backend) if backend else _null()
-    with ctx:
-        per = Parallel(n_jobs=args.jobs, verbose=0 if args.quiet else 5)(
-            delayed(_closed_one)(s, st, marks) for s, st in tasks)
+    backend_info = {"backend": args.backend}
+    if args.backend == "dask":
+        per, backend_info = run_on_dask(tasks, args.scheduler, progress)
+    elif args.backend == "ray":
+        raise ValueError(RAY_DROPPED)
+    else:
+        per = run_local(tasks, args.jobs, args.backend, progress)
+    progress.close()
     rows = [r for rs in per for r in rs]
     wall = time.perf_counter() - t0
     iq_rows = []
@@ -263,9 +366,12 @@ def run_closed_loop(args) -> int:
             bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),
                                   "p90": float(np.percentile(b, 90))}
     targets = _targets(summary, bound, marks, wall, len(seeds))
+    task_cpu = sum(r["cpu_s"] for r in rows if r.get("cpu_s") is not None and r["mark_s"] == marks[0])
     out = {"kind": "closed-loop", "missions": len(seeds), "seeds": seeds, "strategies": strategies,
-           "marks_s": marks, "results": rows, "summary": summary, "bound_default": bound, "targets": targets,
-           "wall_s": wall, "jobs": args.jobs, "cpus": os.cpu_count()}
+           "channel": channel, "marks_s": marks, "results": rows, "summary": summary, "bound_default": bound,
+           "targets": targets, "wall_s": wall, "jobs": args.jobs, "cpus": os.cpu_count(), **backend_info,
+           "throughput": {"tasks": len(tasks), "wall_s": wall, "tasks_per_s": len(tasks) / max(wall, 1e-9),
+                          "task_cpu_s": task_cpu, "tasks_per_cpu_s": len(tasks) / max(task_cpu, 1e-9)}}
     if iq_rows:
         out["iq_subset"] = {"results": iq_rows, "wall_s": iq_wall,
                             "summary": summarize([r for r in iq_rows if r["error_m"] is not None], "strategy", marks),
@@ -301,7 +407,8 @@ def _targets(summary, bound, marks, wall, n) -> dict:
 
 def closed_markdown(out) -> list[str]:
     marks = out["marks_s"]
-    lines = _md_summary(out["summary"], marks, f"Closed loop on the reading-level twin: error (m) over "
+    ch = (out.get("channel") or {}).get("model", "afar")
+    lines = _md_summary(out["summary"], marks, f"Closed loop on the reading-level twin, channel {ch}: error (m) over "
                         f"{out['missions']} missions (rover uniform in the rover box)", out.get("bound_default"))
     t = out["targets"]
     lines.append("| target | value |")
@@ -316,6 +423,11 @@ def closed_markdown(out) -> list[str]:
         lines += ["", "(for a 2-D Gaussian error and sigma_m its RMS: 37 % and 1.8 %)", ""]
     lines.append(f"Wall time: {out['wall_s']:.0f} s for {out['missions']} missions x {len(out['strategies'])} "
                  f"strategies on {out['jobs']} jobs ({out['cpus']} CPUs).")
+    tp = out.get("throughput")
+    if tp:
+        lines.append(f"Throughput ({out.get('backend', 'loky')}): {tp['tasks_per_s']:.3f} missions/s of wall time; "
+                     f"{tp['tasks_per_cpu_s']:.3f} missions per CPU-second of the mission processes "
+                     f"({tp['task_cpu_s'] / max(tp['tasks'], 1):.2f} CPU-s per mission).")
     if "iq_subset" in out:
         iq = out["iq_subset"]
         lines.append("")
@@ -366,14 +478,6 @@ def plot_cdf(out, path):
     plt.close(fig)
 
 
-class _null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
-
-
 def _write_json(path, obj):
     from ..core.jsonlog import _jsonable
     if not path:
@@ -403,9 +507,15 @@ def main(argv=None) -> int:
     c.add_argument("--md", help="also write the tables as Markdown here")
     c.add_argument("--cdf", help="write the CDF plot (PNG) here")
     c.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (joblib)")
+    c.add_argument("--channel", default="afar", metavar="NAME|module:Class",
+                   help="channel model of the twin: afar (default), free-space-clipping, two-ray, field, or a class")
+    c.add_argument("--channel-params", default=None, metavar="JSON|FILE",
+                   help="the channel model's parameters (a JSON object, or a JSON file)")
     c.add_argument("--backend", default="loky", choices=("loky", "threading", "dask", "ray"),
-                   help="joblib backend: loky (this machine), or a cluster through dask or ray")
-    c.add_argument("--scheduler", default=None, help="dask scheduler / ray address for --backend dask|ray")
+                   help="loky/threading: this machine (joblib); dask: a dask.distributed cluster (--scheduler); "
+                        "ray: not supported (an error says why)")
+    c.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="dask scheduler address for --backend dask (e.g. tcp://HEAD:8786; default: a local cluster)")
     c.add_argument("--iq-subset", type=int, default=0, help="re-fly this many missions on the IQ-level twin")
     c.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)

@@ -99,6 +99,45 @@ def dipole_db(el_rad):
     return 20.0 * np.log10(np.maximum(g, 1e-3))
 
 
+def antenna_pattern_db(pp: dict, el_r, el_d):
+    """Both vertical antennas' elevation patterns (dB, 0 at the horizon), the mean of the rover's (``el_r``,
+    earth frame) and the drone's (``el_d``, body frame), for the ``pattern`` parameters ``pp``: shape "power"
+    (fitted): ``-depth_db |sin el|^sharpness`` per end; shape "dipole": weight x a half-wave dipole's, floored
+    at null_floor_db."""
+    if pp.get("shape", "dipole") == "power":
+        k = float(pp["sharpness"])
+        return -0.5 * float(pp["depth_db"]) * (np.abs(np.sin(el_r)) ** k + np.abs(np.sin(el_d)) ** k)
+    w = float(pp["weight"])
+    floor = float(pp["null_floor_db"])
+    return 0.5 * w * (np.maximum(dipole_db(el_r), floor) + np.maximum(dipole_db(el_d), floor))
+
+
+def two_ray_db(hd, ht, hr, wavelength: float, eps_r: float, roughness_m: float = 0.0,
+               polarization: str = "vertical"):
+    """Two-ray interference (dB, relative to the direct ray alone): the ground-reflected ray with the Fresnel
+    coefficient of a plane ground of relative permittivity ``eps_r`` (vertical or horizontal polarisation),
+    reduced by the roughness (Rayleigh factor ``exp(-2 (k h_rms sin psi)^2)``) and by its longer path.
+    ``hd``: horizontal distance (m), ``ht``, ``hr``: the two antennas' heights above the ground (m)."""
+    hd = np.asarray(hd, float)
+    d1 = np.sqrt(hd * hd + (ht - hr) ** 2)
+    d2 = np.sqrt(hd * hd + (ht + hr) ** 2)
+    sin_psi = (ht + hr) / np.maximum(d2, 1e-9)
+    cos2 = 1.0 - sin_psi ** 2
+    er = float(eps_r)
+    root = np.sqrt(er - cos2)
+    if polarization == "vertical":
+        gam = (er * sin_psi - root) / (er * sin_psi + root)
+    elif polarization == "horizontal":
+        gam = (sin_psi - root) / (sin_psi + root)
+    else:
+        raise ValueError(f"polarization {polarization!r}: vertical or horizontal")
+    k = 2 * np.pi / wavelength
+    rough = np.exp(-2.0 * (k * float(roughness_m) * sin_psi) ** 2)
+    ratio = gam * rough * d1 / np.maximum(d2, 1e-9)
+    a = np.abs(1.0 + ratio * np.exp(-1j * k * (d2 - d1)))
+    return 20.0 * np.log10(np.maximum(a, 1e-3))
+
+
 class GaussianField:
     """A stationary Gaussian random field over the plane with exponential covariance
     ``std**2 * exp(-r / corr_m)``, drawn on a periodic ``n x n`` grid of spacing ``grid_m`` by circulant
@@ -174,7 +213,69 @@ class FlightDraw:
     phase0: float
 
 
-class AfarChannel:
+class LinkGeometry:
+    """What every channel model shares (:class:`AfarChannel` and the plug-in models of ``sim/channels``): the
+    geometry seen from the rover's antenna (``rover``: east, north m; ``rover_h``: its height), the code phase
+    and the Doppler from the 3-D distance, and the receiver's noise level. Needs ``rover``, ``rover_h``,
+    ``wavelength``, ``samp_rate``, ``draw`` (a :class:`FlightDraw`) and ``params["receiver"]``."""
+
+    def geometry(self, e, n, alt):
+        """Horizontal distance, 3-D distance and elevation angle (rad) of the drone seen from the rover."""
+        de = np.asarray(e, float) - self.rover[0]
+        dn = np.asarray(n, float) - self.rover[1]
+        dz = np.asarray(alt, float) - self.rover_h
+        hd = np.hypot(de, dn)
+        d3 = np.maximum(np.hypot(hd, dz), 1.0)
+        el = np.arctan2(dz, hd)
+        return hd, d3, el
+
+    def doppler_hz(self, t, e, n, alt):
+        """Doppler shift (Hz) along a path sampled at times t: -(d range / dt) / wavelength."""
+        _, d3, _ = self.geometry(e, n, alt)
+        t = np.asarray(t, float)
+        if t.size < 2:
+            return np.zeros(t.shape)
+        return -np.gradient(d3, t) / self.wavelength
+
+    def delay_samples(self, t, e, n, alt, period: int = 65520):
+        """Code phase (samples, fractional, within the period) of the pilot's arrival: the flight's start
+        phase, the propagation delay and the drift from the sample-clock offset (same crystal as the
+        carrier: ppm)."""
+        _, d3, _ = self.geometry(e, n, alt)
+        t = np.asarray(t, float)
+        tau = self.draw.delay0_samples + d3 / C_LIGHT * self.samp_rate + self.draw.ppm * 1e-6 * self.samp_rate * t
+        return np.mod(tau, period)
+
+    @property
+    def noise_dbfs(self) -> float:
+        return float(self.params["receiver"]["noise_dbfs"])
+
+    def elevations(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
+        """(rover side, drone side) elevation angles (rad): the drone above the rover's horizon, and the rover
+        below the drone's body horizon (its yaw, pitch and roll tilt it)."""
+        de = np.asarray(e, float) - self.rover[0]
+        dn = np.asarray(n, float) - self.rover[1]
+        dz = np.asarray(alt, float) - self.rover_h
+        hd = np.hypot(de, dn)
+        el_r = np.arctan2(dz, hd)
+        d = np.maximum(np.sqrt(de * de + dn * dn + dz * dz), 1e-6)
+        ux, uy, uz = -de / d, -dn / d, -dz / d  # unit vector from the drone to the rover, ENU
+        p = np.radians(np.asarray(pitch_deg, float))
+        r = np.radians(np.asarray(roll_deg, float))
+        y = np.radians(np.asarray(yaw_deg, float))
+        # Body up axis in ENU: earth-up rotated by pitch (nose up) about the right wing, then by roll (right
+        # wing down) about the nose: up = cos(r) (cos(p) z - sin(p) fwd) + sin(r) right.
+        fx, fy = np.sin(y), np.cos(y)           # nose direction (yaw clockwise from north)
+        rx_, ry_ = np.cos(y), -np.sin(y)        # right wing
+        cu = np.cos(p) * np.cos(r)
+        bx = -np.sin(p) * np.cos(r) * fx + np.sin(r) * rx_
+        by = -np.sin(p) * np.cos(r) * fy + np.sin(r) * ry_
+        cos_up = ux * bx + uy * by + uz * cu   # cosine between body-up and the direction to the rover
+        el_d = np.arcsin(np.clip(-cos_up, -1.0, 1.0))
+        return el_r, el_d
+
+
+class AfarChannel(LinkGeometry):
     """The rover-to-drone channel of one simulated flight.
 
     ``rover``: (east, north) metres in ``frame`` (or use :meth:`from_latlon`); ``params``: a dict from
@@ -233,84 +334,40 @@ class AfarChannel:
         self.block = GaussianField(1.0, sh.get("block_corr_m", sh["corr_m"]), rng, gm, gn, origin=origin)
         self.fast_seed = int(rng.integers(2**63 - 1))
 
+    name = "afar"
+
     @classmethod
     def from_latlon(cls, lat: float, lon: float, **kw):
         frame = kw.get("frame") or AFAR_FIELD.frame
         e, n = frame.to_en(lat, lon)
         return cls((float(e), float(n)), **kw)
 
-    # --- the parts, each in dB -----------------------------------------------------------------------------
-    def geometry(self, e, n, alt):
-        """Horizontal distance, 3-D distance and elevation angle (rad) of the drone seen from the rover."""
-        de = np.asarray(e, float) - self.rover[0]
-        dn = np.asarray(n, float) - self.rover[1]
-        dz = np.asarray(alt, float) - self.rover_h
-        hd = np.hypot(de, dn)
-        d3 = np.maximum(np.hypot(hd, dz), 1.0)
-        el = np.arctan2(dz, hd)
-        return hd, d3, el
+    @classmethod
+    def from_config(cls, rover, *, seed=0, frame=None, params: dict | None = None, **draws):
+        """The channel interface's constructor (``sim.channels.make_channel``): ``params`` (the config's
+        ``channel`` section less ``model``) are overrides on the calibrated parameters; ``draws`` fix
+        per-flight values (``link_db``, ``power_offset_db``, ``ppm``, ``exponent``)."""
+        return cls(rover, overrides=params, seed=seed, frame=frame, **draws)
 
+    # --- the parts, each in dB -----------------------------------------------------------------------------
     def path_loss_db(self, d3):
         return -10.0 * self.draw.exponent * np.log10(np.maximum(d3, 1.0))
-
-    def elevations(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
-        """(rover side, drone side) elevation angles (rad): the drone above the rover's horizon, and the rover
-        below the drone's body horizon (its yaw, pitch and roll tilt it)."""
-        de = np.asarray(e, float) - self.rover[0]
-        dn = np.asarray(n, float) - self.rover[1]
-        dz = np.asarray(alt, float) - self.rover_h
-        hd = np.hypot(de, dn)
-        el_r = np.arctan2(dz, hd)
-        d = np.maximum(np.sqrt(de * de + dn * dn + dz * dz), 1e-6)
-        ux, uy, uz = -de / d, -dn / d, -dz / d  # unit vector from the drone to the rover, ENU
-        p = np.radians(np.asarray(pitch_deg, float))
-        r = np.radians(np.asarray(roll_deg, float))
-        y = np.radians(np.asarray(yaw_deg, float))
-        # Body up axis in ENU: earth-up rotated by pitch (nose up) about the right wing, then by roll (right
-        # wing down) about the nose: up = cos(r) (cos(p) z - sin(p) fwd) + sin(r) right.
-        fx, fy = np.sin(y), np.cos(y)           # nose direction (yaw clockwise from north)
-        rx_, ry_ = np.cos(y), -np.sin(y)        # right wing
-        cu = np.cos(p) * np.cos(r)
-        bx = -np.sin(p) * np.cos(r) * fx + np.sin(r) * rx_
-        by = -np.sin(p) * np.cos(r) * fy + np.sin(r) * ry_
-        cos_up = ux * bx + uy * by + uz * cu   # cosine between body-up and the direction to the rover
-        el_d = np.arcsin(np.clip(-cos_up, -1.0, 1.0))
-        return el_r, el_d
 
     def pattern_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """Both antennas' elevation patterns (dB, 0 at the horizon), the mean of the rover's (earth frame) and
         the drone's (body frame). Shape "power" (fitted): -depth_db * |sin el|^sharpness per end, a null of
         depth_db straight up that opens at high elevation only; shape "dipole": weight x a half-wave
         dipole's, floored at null_floor_db."""
-        pp = self.params["pattern"]
         el_r, el_d = self.elevations(e, n, alt, yaw_deg, pitch_deg, roll_deg)
-        if pp.get("shape", "dipole") == "power":
-            k = float(pp["sharpness"])
-            return -0.5 * float(pp["depth_db"]) * (np.abs(np.sin(el_r)) ** k + np.abs(np.sin(el_d)) ** k)
-        w = float(pp["weight"])
-        floor = float(pp["null_floor_db"])
-        return 0.5 * w * (np.maximum(dipole_db(el_r), floor) + np.maximum(dipole_db(el_d), floor))
+        return antenna_pattern_db(self.params["pattern"], el_r, el_d)
 
     def ground_db(self, hd, alt):
         """Two-ray interference (dB, relative to the direct ray alone) for a vertical-polarised wave."""
         gp = self.params["ground"]
         if not gp.get("enabled", True):
             return np.zeros(np.broadcast(np.asarray(hd), np.asarray(alt)).shape)
-        hd = np.asarray(hd, float)
-        ht = np.maximum(np.asarray(alt, float), 0.1)
-        hr = self.rover_h
-        d1 = np.sqrt(hd * hd + (ht - hr) ** 2)
-        d2 = np.sqrt(hd * hd + (ht + hr) ** 2)
-        sin_psi = (ht + hr) / np.maximum(d2, 1e-9)
-        cos2 = 1.0 - sin_psi ** 2
-        er = float(gp["eps_r"])
-        root = np.sqrt(er - cos2)
-        gam = (er * sin_psi - root) / (er * sin_psi + root)
-        k = 2 * np.pi / self.wavelength
-        rough = np.exp(-2.0 * (k * float(gp["roughness_m"]) * sin_psi) ** 2)
-        ratio = gam * rough * d1 / np.maximum(d2, 1e-9)
-        a = np.abs(1.0 + ratio * np.exp(-1j * k * (d2 - d1)))
-        return 20.0 * np.log10(np.maximum(a, 1e-3))
+        return two_ray_db(hd, np.maximum(np.asarray(alt, float), 0.1), self.rover_h, self.wavelength,
+                          float(gp["eps_r"]), float(gp["roughness_m"]))
 
     def yaw_db(self, e, n, yaw_deg):
         """Gain (dB) from the drone's heading relative to the bearing to the rover (body blockage)."""
@@ -385,31 +442,22 @@ class AfarChannel:
         return (self.draw.link_db + self.path_loss_db(d3) + self.pattern_db(e, n, alt, yaw_deg, pitch_deg, roll_deg)
                 + self.ground_db(hd, alt) + self.yaw_db(e, n, yaw_deg))
 
-    def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
-        """Ec/N0 (dB) of the pilot at the drone, before the receiver (no fast fading)."""
+    def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, t=None):
+        """Ec/N0 (dB) of the pilot at the drone, before the receiver (no fast fading). ``t`` (the times, the
+        channel interface's argument) is not used: this channel does not change in time."""
         return self.mean_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.shadowing_db(e, n, alt)
 
-    def doppler_hz(self, t, e, n, alt):
-        """Doppler shift (Hz) along a path sampled at times t: -(d range / dt) / wavelength."""
-        _, d3, _ = self.geometry(e, n, alt)
-        t = np.asarray(t, float)
-        if t.size < 2:
-            return np.zeros(t.shape)
-        return -np.gradient(d3, t) / self.wavelength
-
-    def delay_samples(self, t, e, n, alt, period: int = 65520):
-        """Code phase (samples, fractional, within the period) of the pilot's arrival: the flight's start
-        phase, the propagation delay and the drift from the sample-clock offset (same crystal as the
-        carrier: ppm)."""
-        _, d3, _ = self.geometry(e, n, alt)
-        t = np.asarray(t, float)
-        tau = self.draw.delay0_samples + d3 / C_LIGHT * self.samp_rate + self.draw.ppm * 1e-6 * self.samp_rate * t
-        return np.mod(tau, period)
-
-    # --- the receiver ------------------------------------------------------------------------------------------
-    @property
-    def noise_dbfs(self) -> float:
-        return float(self.params["receiver"]["noise_dbfs"])
+    def bound_model(self) -> dict:
+        """The Gaussian part of this flight's channel, for the Cramér-Rao bound: the drawn exponent, the clear
+        line-of-sight shadowing (std, correlation), the per-reading spread while moving, the rover antenna's
+        height and the antenna pattern (-depth |sin el|^sharpness). Blockage, censoring and saturation, which
+        only make the twin harder, are left out, so the bound stays a lower bound."""
+        sh, pp, ff = self.params["shadowing"], self.params["pattern"], self.params["fast_fading"]
+        out = {"exponent": float(self.draw.exponent), "sigma_s_db": float(sh["std_db"]),
+               "corr_m": float(sh["corr_m"]), "sigma_w_db": float(ff["std_db"]), "tx_h": float(self.rover_h)}
+        if pp.get("shape") == "power":
+            out.update(pattern_depth_db=float(pp["depth_db"]), pattern_sharpness=float(pp["sharpness"]))
+        return out
 
     def describe(self) -> dict:
         """The flight's drawn values and the main parameters (for logs)."""

@@ -23,6 +23,7 @@ from ..core.geodesy import distance_m
 from ..core.mission import Mission, MissionConfig
 from ..core.sample_filter import SampleFilter, filter_config
 from .channel import AfarChannel
+from .channels import channel_name, make_channel
 from .direct_link import DirectLink
 from .twin_readings import ReadingTwin
 from .vehicle import VehicleSim
@@ -39,11 +40,13 @@ def draw_rover(seed: int, field: Field = AFAR_FIELD) -> tuple[float, float]:
 
 def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mission_cfg=None,
                 filter_preset: str = "default", filter_overrides: dict | None = None,
-                channel_overrides: dict | None = None, faults=(), log=None, dt: float = 0.1,
+                channel_overrides: dict | None = None, channel=None, faults=(), log=None, dt: float = 0.1,
                 physics_hz: float = 20.0, t_max: float | None = None, keep_samples: bool = True,
                 path_hz: float = 1.0, batch_s: float = 1.0) -> dict:
     """Fly one mission; returns a JSON-able dict: the estimates at the marks with their errors, the path flown
-    (``path_hz``), the samples (when ``keep_samples``), counters and wall time."""
+    (``path_hz``), the samples (when ``keep_samples``), counters and wall time. ``channel``: the channel model
+    (a name of ``sim.channels.CHANNELS``, ``module:Class``, or a config section ``{model: ..., parameters}``;
+    default the calibrated ``afar``); ``channel_overrides``: its parameters (for ``afar``: overrides)."""
     wall0 = time.perf_counter()
     cfg = mission_cfg if isinstance(mission_cfg, MissionConfig) else MissionConfig.from_dict(mission_cfg)
     for f in faults:
@@ -51,7 +54,10 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
             raise ValueError(f"unknown fault {f!r} (kinds: {', '.join(FAULT_KINDS)})")
     frame = field.frame
     rover_e, rover_n = (float(v) for v in frame.to_en(rover[0], rover[1]))
-    channel = AfarChannel((rover_e, rover_n), overrides=channel_overrides, seed=int(seed), frame=frame)
+    if channel is None:
+        channel = AfarChannel((rover_e, rover_n), overrides=channel_overrides, seed=int(seed), frame=frame)
+    else:
+        channel = make_channel(channel, (rover_e, rover_n), seed=int(seed), frame=frame, params=channel_overrides)
     twin = ReadingTwin(channel)
     for f in faults:
         if f["kind"] == "interference":
@@ -142,7 +148,7 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
         "path": [list(p) for p in path], "samples": samples if keep_samples else [],
         "live": [e for e in estimates if e.get("mark") == "live"],
         "filter_counts": dict(filt.counts), "link": dict(link.counters), "mission": mission.summary(),
-        "channel": channel.gaussian_equivalent(), "channel_draw": {k: float(v) for k, v in vars(channel.draw).items()},
+        "channel_model": channel_name(channel), "channel": channel.gaussian_equivalent(), "channel_draw": {k: float(v) for k, v in vars(channel.draw).items()},
         "bound_model": bound_model(channel),
         "targets_sent": [list(t) for t in link.sent_targets],
         "sim_s": link.t, "wall_s": time.perf_counter() - wall0,
@@ -150,16 +156,9 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
 
 
 def bound_model(channel) -> dict:
-    """The Gaussian part of this flight's channel, for the Cramér-Rao bound: the drawn exponent, the clear
-    line-of-sight shadowing (std, correlation), the per-reading spread while moving, the rover antenna's
-    height and the antenna pattern (-depth |sin el|^sharpness). Blockage, censoring and saturation, which only
-    make the twin harder, are left out, so the bound stays a lower bound."""
-    sh, pp, ff = channel.params["shadowing"], channel.params["pattern"], channel.params["fast_fading"]
-    out = {"exponent": float(channel.draw.exponent), "sigma_s_db": float(sh["std_db"]), "corr_m": float(sh["corr_m"]),
-           "sigma_w_db": float(ff["std_db"]), "tx_h": float(channel.rover_h)}
-    if pp.get("shape") == "power":
-        out.update(pattern_depth_db=float(pp["depth_db"]), pattern_sharpness=float(pp["sharpness"]))
-    return out
+    """The Gaussian part of this flight's channel, for the Cramér-Rao bound (the channel's ``bound_model()``:
+    see ``AfarChannel.bound_model`` and ``sim.channels.ChannelModel.bound_model``)."""
+    return channel.bound_model()
 
 
 def _deliver(new, mission, store, keep):

@@ -31,6 +31,7 @@ import numpy as np
 from ..core.field import AFAR_FIELD
 from ..core.waveform import AFAR_PILOT, PilotSpec
 from .channel import AfarChannel, C_LIGHT
+from .channels import ecn0 as checked_ecn0, make_channel
 from .twin_readings import ReadingTwin, clip_iq, pilot_constants
 
 KNOT = 4096  # samples between channel evaluations (2 ms at 2 Msps: 1 cm at 5 m/s)
@@ -50,15 +51,24 @@ class IqTwin:
     channel's ``params``/``overrides``/``link_db``/``power_offset_db``/``ppm`` (see AfarChannel); ``t0``:
     mission time of the first sample; ``start_*``: the drone's position before any telemetry (default: the
     launch point, on the ground); ``truth``: optional callable t -> state (attributes or keys lat, lon, alt_m,
-    heading_deg, pitch_deg, roll_deg, vn_mps, ve_mps, vd_mps) used instead of telemetry for the channel."""
+    heading_deg, pitch_deg, roll_deg, vn_mps, ve_mps, vd_mps) used instead of telemetry for the channel;
+    ``channel``: a plug-in model of ``sim.channels`` instead of the calibrated one (a name, ``module:Class``
+    or a config section ``{model: ..., parameters}``; ``overrides`` are then its parameters)."""
 
     def __init__(self, rover_lat: float, rover_lon: float, *, seed=0, params=None, overrides=None, t0: float = 0.0,
                  start_lat=None, start_lon=None, start_alt_m: float = 0.0, link_db=None, power_offset_db=None,
-                 ppm=None, truth=None, spec: PilotSpec = AFAR_PILOT, frame=None, extrapolate_s: float = 1.0):
+                 ppm=None, truth=None, spec: PilotSpec = AFAR_PILOT, frame=None, extrapolate_s: float = 1.0,
+                 channel=None):
         self.frame = AFAR_FIELD.frame if frame is None else frame
-        self.channel = AfarChannel.from_latlon(rover_lat, rover_lon, params=params, overrides=overrides, seed=seed,
-                                               frame=self.frame, link_db=link_db, power_offset_db=power_offset_db,
-                                               ppm=ppm)
+        if channel in (None, "", "afar") or channel == {"model": "afar"}:
+            self.channel = AfarChannel.from_latlon(rover_lat, rover_lon, params=params, overrides=overrides,
+                                                   seed=seed, frame=self.frame, link_db=link_db,
+                                                   power_offset_db=power_offset_db, ppm=ppm)
+        else:  # a plug-in model (sim.channels): name, module:Class or a config section; overrides its parameters
+            draws = {k: v for k, v in (("link_db", link_db), ("power_offset_db", power_offset_db), ("ppm", ppm))
+                     if v is not None}
+            self.channel = make_channel(channel, tuple(float(v) for v in self.frame.to_en(rover_lat, rover_lon)),
+                                        seed=seed, frame=self.frame, params=overrides, **draws)
         self.spec = spec
         self.fs = float(spec.samp_rate)
         self.L = spec.period_samples
@@ -215,7 +225,7 @@ class IqTwin:
         kv = np.linspace(v0, v0 + m, nk)
         tk = self.t0 + kv / self.fs
         e, n, alt, yaw, pitch, roll, ve, vn, vu = self.state(tk)
-        ecn0 = ch.ecn0_db(e, n, alt, np.mod(yaw, 360.0), pitch, roll)
+        ecn0 = checked_ecn0(ch, e, n, alt, np.mod(yaw, 360.0), pitch, roll, t=tk)
         amp_db = self.noise_dbfs + ecn0 + self._amp_ref_db
         # code phase (unwrapped, samples) and carrier frequency at the knots
         _, d3, _ = ch.geometry(e, n, alt)

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..core.waveform import AFAR_PILOT, PilotSpec
 from .channel import AfarChannel
+from .channels import ecn0
 
 SOUNDER_DEFAULTS = {
     "m_noise": 4094.0,       # chip-spaced lags the peak search sees besides the pilot's
@@ -313,7 +314,8 @@ def _interp_state(t, ts, *cols):
 class ReadingTwin:
     """Readings of one simulated flight, produced chunk by chunk as the drone flies (closed loop).
 
-    ``channel``: an :class:`AfarChannel`; ``seed``: the readings' own random stream (default: derived from
+    ``channel``: an :class:`AfarChannel` or any model of ``sim.channels`` (the interface: its ``ecn0_db``,
+    checked for shape and NaN on every call, its draw and its receiver parameters); ``seed``: the readings' own random stream (default: derived from
     the channel's seed). Call :meth:`readings` with the drone's true state at the reading times (see
     :meth:`times` and :meth:`along`). Deterministic: the same channel seed, seed and calls give the same
     readings."""
@@ -381,7 +383,7 @@ class ReadingTwin:
     def ecn0_db(self, t, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0):
         """The Ec/N0 (dB) at the receiver input for these readings, fast fading included (advances the
         fading state)."""
-        return self.channel.ecn0_db(e, n, alt, yaw_deg, pitch_deg, roll_deg) + self.fast_fading(t, e, n)
+        return ecn0(self.channel, e, n, alt, yaw_deg, pitch_deg, roll_deg, t=t) + self.fast_fading(t, e, n)
 
     def readings(self, t, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, *, vel=None) -> dict:
         """Readings at times ``t`` (arrays; the drone's true ENU position, altitude above the rover's ground,

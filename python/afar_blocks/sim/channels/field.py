@@ -1,0 +1,132 @@
+"""``field``: a gridded map of the received pilot's power, read from a file and interpolated bilinearly in the
+drone's horizontal position, so that a ray tracer's map or a measured one can be flown.
+
+Parameters (the config's ``channel`` section): ``path`` (default: the example map shipped beside this file,
+``field_example.npz``), ``quantity`` (``ecn0_db`` or ``power_dbm``; default: whichever the file has),
+``noise_figure_db`` (only for ``power_dbm``: Ec/N0 = P - (-174 + 10 log10(chip_rate) + NF), the receiver's
+noise in the 125 kHz chip band; default 6 dB, a B210's at 3.2 GHz), ``relative`` (the axes are offsets from
+the rover, so that one map serves every rover draw; default: the file's own flag, else true; false: absolute
+ENU of ``AFAR_FIELD.frame``, the map then holds for one rover position only), ``offset_db`` (added).
+
+File formats (pick what you have):
+
+- ``.npz`` (numpy): ``east_m`` (nx,), ``north_m`` (ny,) strictly increasing axes, ``ecn0_db`` or ``power_dbm``
+  (ny, nx); optional scalars ``relative`` (bool) and ``alt_m`` (the altitude the map is for: information);
+- ``.csv``: a header with ``east_m,north_m`` and ``ecn0_db`` or ``power_dbm``, one row per node of a full
+  regular grid, in any order (a ray tracer's or a spreadsheet's export).
+
+Outside the grid the nearest edge value holds (a map should cover the drone box around every rover: the
+example covers +-500 m). The map is one altitude: ``alt`` only enters through the rover's antenna height in
+the code phase. Per-flight draws: only the receiver's (power offset, oscillator); the map itself is fixed.
+The example map: the ``two-ray`` model's mean (free space, ground reflection, antenna pattern) at 40 m plus
+one frozen draw of its 5.2 dB / 28 m shadowing (seed 0), on a 5 m grid (``bench/make_field_example.py``).
+"""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from . import ChannelModel
+
+EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")
+QUANTITIES = ("ecn0_db", "power_dbm")
+
+
+def _check_axis(a, name, path):
+    a = np.asarray(a, float).ravel()
+    if a.size < 2 or not np.all(np.isfinite(a)) or not np.all(np.diff(a) > 0):
+        raise ValueError(f"{path}: {name} must be at least 2 finite, strictly increasing values")
+    return a
+
+
+def read_field(path) -> dict:
+    """The map in a file: {east_m, north_m, quantity, values (ny, nx), relative (None if the file is silent)}."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such field map")
+    if p.suffix.lower() == ".npz":
+        try:
+            z = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{p}: not a readable .npz ({exc})") from exc
+        q = [k for k in QUANTITIES if k in z.files]
+        for k in ("east_m", "north_m"):
+            if k not in z.files:
+                raise ValueError(f"{p}: lacks array {k!r} (has {', '.join(z.files)})")
+        if not q:
+            raise ValueError(f"{p}: lacks a map: ecn0_db or power_dbm (has {', '.join(z.files)})")
+        e, n, v = z["east_m"], z["north_m"], np.asarray(z[q[0]], float)
+        rel = bool(z["relative"]) if "relative" in z.files else None
+    elif p.suffix.lower() == ".csv":
+        with open(p, newline="") as f:
+            rows = list(csv.reader(f))
+        if not rows:
+            raise ValueError(f"{p}: empty file")
+        head = [h.strip() for h in rows[0]]
+        q = [k for k in QUANTITIES if k in head]
+        if "east_m" not in head or "north_m" not in head or not q:
+            raise ValueError(f"{p}: header must have east_m, north_m and ecn0_db or power_dbm (has {', '.join(head)})")
+        ci = [head.index(k) for k in ("east_m", "north_m", q[0])]
+        try:
+            a = np.array([[float(r[i]) for i in ci] for r in rows[1:] if r], float)
+        except (ValueError, IndexError) as exc:
+            raise ValueError(f"{p}: a row is not three numbers ({exc})") from exc
+        e, n = np.unique(a[:, 0]), np.unique(a[:, 1])
+        if a.shape[0] != e.size * n.size:
+            raise ValueError(f"{p}: {a.shape[0]} rows do not fill a regular grid of {e.size} x {n.size} nodes")
+        v = np.full((n.size, e.size), np.nan)
+        v[np.searchsorted(n, a[:, 1]), np.searchsorted(e, a[:, 0])] = a[:, 2]
+        rel = None
+    else:
+        raise ValueError(f"{p}: a field map is .npz or .csv")
+    e = _check_axis(e, "east_m", p)
+    n = _check_axis(n, "north_m", p)
+    if v.shape != (n.size, e.size):
+        raise ValueError(f"{p}: {q[0]} has shape {v.shape}, the axes say ({n.size}, {e.size}) (north, east)")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{p}: {q[0]} has {int((~np.isfinite(v)).sum())} non-finite values (or missing nodes)")
+    return {"east_m": e, "north_m": n, "quantity": q[0], "values": v, "relative": rel}
+
+
+def bilinear(ax_e, ax_n, v, e, n):
+    """``v`` (ny, nx) on the axes, bilinear at (e, n) (arrays); the nearest edge value outside."""
+    e = np.clip(np.asarray(e, float), ax_e[0], ax_e[-1])
+    n = np.clip(np.asarray(n, float), ax_n[0], ax_n[-1])
+    i = np.clip(np.searchsorted(ax_e, e, side="right") - 1, 0, ax_e.size - 2)
+    j = np.clip(np.searchsorted(ax_n, n, side="right") - 1, 0, ax_n.size - 2)
+    fx = (e - ax_e[i]) / (ax_e[i + 1] - ax_e[i])
+    fy = (n - ax_n[j]) / (ax_n[j + 1] - ax_n[j])
+    return ((1 - fx) * (1 - fy) * v[j, i] + fx * (1 - fy) * v[j, i + 1]
+            + (1 - fx) * fy * v[j + 1, i] + fx * fy * v[j + 1, i + 1])
+
+
+class FieldMap(ChannelModel):
+    name = "field"
+    DEFAULTS = {"path": None, "quantity": None, "noise_figure_db": 6.0, "relative": None, "offset_db": 0.0,
+                "exponent": 2.0}
+
+    def setup(self, rng):
+        p = self.params
+        m = read_field(p["path"] or EXAMPLE_PATH)
+        q = p["quantity"] or m["quantity"]
+        if q != m["quantity"]:
+            raise ValueError(f"{p['path'] or EXAMPLE_PATH}: has {m['quantity']}, not {q}")
+        v = m["values"]
+        if q == "power_dbm":
+            v = v - (-174.0 + 10 * np.log10(float(p["chip_rate"])) + float(p["noise_figure_db"]))
+        self.grid = v + float(p["offset_db"])
+        self.axes = (m["east_m"], m["north_m"])
+        rel = p["relative"] if p["relative"] is not None else m["relative"]
+        self.relative = True if rel is None else bool(rel)
+        self.map_path = str(p["path"] or EXAMPLE_PATH)
+        return {"exponent": float(p["exponent"])}
+
+    def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, t=None):
+        e = np.asarray(e, float)
+        n = np.asarray(n, float)
+        if self.relative:
+            e, n = e - self.rover[0], n - self.rover[1]
+        v = bilinear(self.axes[0], self.axes[1], self.grid, e, n)
+        return np.broadcast_to(v, np.broadcast(e, n, np.asarray(alt)).shape).copy()
