@@ -20,6 +20,10 @@ parameters:
     label: Channel Parameters (JSON, empty = calibrated)
     dtype: file_open
     default: ''
+-   id: channel
+    label: Channel Model
+    dtype: string
+    default: 'afar'
 -   id: max_speedup
     label: Max Speed-up (x real time, 0 = unthrottled)
     dtype: real
@@ -86,7 +90,7 @@ templates:
     make: afar_blocks.twin_source(rover_lat=${rover_lat}, rover_lon=${rover_lon}, seed=${seed}, params=${params},
         clock=${clock}, t0=${t0}, max_speedup=${max_speedup}, sync_telemetry=${sync_telemetry},
         sync_timeout_s=${sync_timeout_s}, telemetry_lag_s=${telemetry_lag_s}, link_db=${link_db},
-        power_offset_db=${power_offset_db}, chunk=${chunk})
+        power_offset_db=${power_offset_db}, chunk=${chunk}, channel=${channel})
 
 documentation: |-
     The IQ-level digital twin: the AFAR pilot (2 Msps, 3.24 GHz) as the drone's B210 would receive it from a
@@ -101,6 +105,10 @@ documentation: |-
     Master of simulated time: it advances its SimClock (Clock, or its own) by the duration of what it emits;
     with Wait for Telemetry it waits (up to the timeout, wall time) until telemetry has caught up with its
     time, so that a vehicle emulator on the same clock stays in step. Max Speed-up throttles it.
+
+    Channel Model: afar (the calibrated channel above), free-space-clipping (AERPAW's emulator: free space and a
+    clipping receiver), two-ray (direct and ground-reflected rays, antenna pattern, log-normal shadowing), field
+    (a gridded map from a file), or module:Class of your own (see sim/channels in the README).
 
     Fault hooks (control port, PMT dicts): {fault: interference, start_s, duration_s, inr_db} adds white
     interference inr_db above the noise; {fault: gap, t_s, n_samples} drops samples (the clock moves on).

@@ -34,16 +34,19 @@ class twin_source(gr.sync_block):
     ``start_lat``, ``start_lon``, ``start_alt_m`` (where the drone is before any telemetry; default the
     launch point on the ground); ``link_db``, ``power_offset_db``, ``ppm`` (fix the per-flight draws);
     ``interference`` [(start_s, duration_s, inr_db)], ``gaps`` [(t_s, n_samples)]; ``chunk`` (max samples per
-    work call, for the clock's granularity)."""
+    work call, for the clock's granularity); ``channel`` (the channel model, ``sim/channels``: '' or 'afar' for
+    the calibrated one, 'free-space-clipping', 'two-ray', 'field', 'module:Class', or a dict ``{model: ...,
+    parameters}``; ``overrides`` are then its parameters)."""
 
     def __init__(self, rover_lat=35.7281, rover_lon=-78.6973, seed=0, params="", overrides=None, clock=None,
                  t0=0.0, max_speedup=0.0, sync_telemetry=True, sync_timeout_s=2.0, telemetry_lag_s=0.25,
                  truth=None, start_lat=None, start_lon=None, start_alt_m=0.0, link_db=None, power_offset_db=None,
-                 ppm=None, interference=(), gaps=(), chunk=16384):
+                 ppm=None, interference=(), gaps=(), chunk=16384, channel=None):
         gr.sync_block.__init__(self, name="afar_twin_source", in_sig=None, out_sig=[np.complex64])
         self.twin = IqTwin(rover_lat, rover_lon, seed=seed, params=params or None, overrides=overrides,
                            t0=t0, start_lat=start_lat, start_lon=start_lon, start_alt_m=start_alt_m,
-                           link_db=link_db, power_offset_db=power_offset_db, ppm=ppm, truth=truth)
+                           link_db=link_db, power_offset_db=power_offset_db, ppm=ppm, truth=truth,
+                           channel=channel or None)
         for burst in interference or ():
             self.twin.add_interference(*burst)
         for g in gaps or ():

@@ -176,14 +176,17 @@ def _bound_at(res: dict, mark: float) -> float:
 
 def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
     """One mission of one strategy (the campaign's task, on this machine or on a cluster's worker):
-    deterministic for (seed, strategy, channel)."""
+    deterministic for (seed, strategy, channel), bit for bit wherever it runs: on one BLAS thread (a matrix
+    product's rounding depends on how many threads share it; joblib's loky workers had one already)."""
+    import threadpoolctl
     from ..core.strategies import filter_preset_for, make_strategy
     from ..sim.runner import draw_rover, run_mission
     rover = draw_rover(seed)
     cpu0 = time.process_time()
-    res = run_mission(make_strategy(strategy), rover=rover, seed=seed, filter_preset=filter_preset_for(strategy),
-                      mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9},
-                      channel=channel)
+    with threadpoolctl.threadpool_limits(1):
+        res = run_mission(make_strategy(strategy), rover=rover, seed=seed, filter_preset=filter_preset_for(strategy),
+                          mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9},
+                          channel=channel)
     rows = []
     from ..core.mission import mark_name
     for mark in marks:

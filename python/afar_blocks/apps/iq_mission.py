@@ -286,7 +286,8 @@ class IqMission(gr.top_block):
         from .. import pn_sounder, twin_source
         twin_clock = self.clock
         self.twin = twin_source(self.rover[0], self.rover[1], seed=int(seed), clock=twin_clock, truth=truth,
-                                max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True)
+                                max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True,
+                                channel=cfg.get("channel"))
         # Full chunks: GNU Radio would otherwise call work with whatever buffer space is free (a few thousand
         # samples), which halves the twin's speed.
         lvl = self.twin.logger.get_string_level()

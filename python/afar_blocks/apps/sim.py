@@ -1,6 +1,7 @@
 """afar_sim: a whole simulated mission, from the ground to the two estimates and back, on the digital twin.
 
     afar_sim [--iq | --readings] [--preset default|paper|lawnmower] [--config FILE] [--seed N]
+             [--channel afar|free-space-clipping|two-ray|field|module:Class]
              [--rover LAT,LON] [--out DIR] [--marks 180,600] [--duration S] [--speedup K]
              [--zmq ENDPOINT|none] [--autopilot CONNECTION] [--resume LOG]
              [--fault KIND:T[:DURATION[:INR_DB]]] ... [-q]
@@ -13,6 +14,8 @@ same mission on the reading-level twin (sim/runner.py): seconds instead of minut
 The rover (the hidden transmitter) is at ``--rover`` or drawn uniformly in the rover box from ``--seed``.
 Marks and the search's length come from the config (``mission.marks_s``, ``mission.end_s``) or ``--marks`` and
 ``--duration`` (seconds after takeoff; the default: search until the last mark, 600 s, then return).
+``--channel`` (or the config's ``channel`` section: ``model`` and the model's parameters) picks the twin's
+channel model at both levels (``sim/channels``: afar, the calibrated default; free-space-clipping; two-ray; field).
 
 Outputs in ``--out`` (default out/sim): mission.jsonl (the log, append-only JSON lines), readings.csv (IQ
 level) and samples.csv, estimates.json (the marks with their errors against the truth), map_<mark>.png at
@@ -64,6 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="search strategy (default: default)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="JSON/TOML sections overriding any parameter: mission, strategy, map, planner, filter, vehicle")
+    p.add_argument("--channel", default=None, metavar="NAME|module:Class",
+                   help="the twin's channel model: afar (default: calibrated on the real flights), "
+                        "free-space-clipping, two-ray, field, or an importable class; its parameters: the config's "
+                        "channel section")
     p.add_argument("--seed", type=int, default=None, help="seed of the channel, the vehicle and the rover draw (default 1)")
     p.add_argument("--rover", type=latlon, default=None, metavar="LAT,LON",
                    help="where the transmitter is (default: drawn in the rover box from --seed)")
@@ -222,7 +229,8 @@ def _settings(args):
             raise ValueError(f"{args.resume}: no 'run' record: not a log written by {PROG}")
         given = [o for o, v in (("--preset", args.preset), ("--seed", args.seed), ("--rover", args.rover),
                                 ("--config", args.config), ("--marks", args.marks), ("--duration", args.duration),
-                                ("--fault", args.fault or None), ("--readings", args.level == "readings"))
+                                ("--fault", args.fault or None), ("--readings", args.level == "readings"),
+                                ("--channel", args.channel))
                  if v]
         if given:
             raise ValueError(f"--resume takes {', '.join(given)} from the log; leave {'it' if len(given) == 1 else 'them'} out")
@@ -233,10 +241,16 @@ def _settings(args):
     preset = args.preset or "default"
     seed = 1 if args.seed is None else int(args.seed)
     config = config_from_file(args.config) if args.config else {}
-    bad = sorted(set(config) - {"mission", "strategy", "map", "planner", "filter", "vehicle"})
+    bad = sorted(set(config) - {"mission", "strategy", "map", "planner", "filter", "vehicle", "channel"})
     if bad:
         raise ValueError(f"{args.config}: unknown section(s) {', '.join(bad)} "
-                         "(mission, strategy, map, planner, filter, vehicle)")
+                         "(mission, strategy, map, planner, filter, vehicle, channel)")
+    if args.channel is not None or config.get("channel") is not None:
+        from ..sim.channels import make_channel, split_config
+        model, params = split_config(config.get("channel"))
+        section = {"model": args.channel or model, **params}
+        make_channel(section, (100.0, 200.0), seed=0)  # a bad name or model: said now, naming it
+        config = dict(config, channel=section)
     mission = dict(config.get("mission") or {})
     if args.marks:
         mission["marks_s"] = _marks(args.marks)
@@ -496,7 +510,7 @@ def _run_readings(args, s, rec, pr) -> int:
     wall0 = time.monotonic()
     r = run_mission(strategy, rover=s["rover"], seed=s["seed"], mission_cfg=cfg.get("mission"),
                     filter_preset=filter_preset_for(s["preset"]), filter_overrides=cfg.get("filter"),
-                    faults=faults, log=rec.log, keep_samples=True)
+                    faults=faults, log=rec.log, keep_samples=True, channel=cfg.get("channel"))
     wall = time.monotonic() - wall0
     for smp in r["samples"]:
         rec.on_sample(smp)

@@ -174,7 +174,7 @@ class ChannelModel(LinkGeometry):
     +- ``_std``), the oscillator's ppm (uniform +-``receiver.ppm_max``), the code's and the carrier's start
     phases; then :meth:`setup` (the model's own draws); then the seed of the fast fading."""
 
-    name = "custom"
+    name = None  # set by make_channel to the name or module:Class it was asked by, unless the class says
     DEFAULTS: dict = {}
 
     def __init__(self, rover=(0.0, 0.0), *, seed=0, frame=None, params: dict | None = None,
@@ -249,7 +249,7 @@ class ChannelModel(LinkGeometry):
 
     def describe(self) -> dict:
         d = self.draw
-        return {"model": self.name, "rover_e": self.rover[0], "rover_n": self.rover[1], "link_db": d.link_db,
+        return {"model": channel_name(self), "rover_e": self.rover[0], "rover_n": self.rover[1], "link_db": d.link_db,
                 "power_offset_db": d.power_offset_db, "ppm": d.ppm, "cfo_hz": d.cfo_hz, "exponent": d.exponent}
 
 
