@@ -25,6 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
+from afar_blocks.apps.bench import _write_json  # noqa: E402
 from afar_blocks.core import flightlog  # noqa: E402
 from afar_blocks.core.field import AFAR_FIELD  # noqa: E402
 from afar_blocks.core.paths import testbed_dir  # noqa: E402
@@ -127,9 +128,7 @@ def main(argv=None) -> int:
     print(f"\ntwin - record along the path: median {np.median(tw_res):+.2f} dB, rms {out['twin_along_path']['rms_diff_db']:.2f} dB;"
           f" quality median record {out['twin_along_path']['quality_median']['record']:.1f} / twin "
           f"{out['twin_along_path']['quality_median']['twin']:.1f} dB")
-    ob = ROOT / "out" / "bench"
-    ob.mkdir(parents=True, exist_ok=True)
-    (ob / "fit_free_space_clipping.json").write_text(json.dumps(out, indent=1))
+    _write_json(ROOT / "out" / "bench" / "fit_free_space_clipping.json", out)
     return 0
 
 

@@ -9,7 +9,8 @@ cd "$here"
 DEBS=(gnuradio gnuradio-dev cmake g++ make pkg-config
       python3-venv python3-pip python3-numpy python3-scipy python3-sklearn python3-zmq python3-matplotlib
       python3-pytest python3-pytest-timeout python3-hypothesis python3-joblib python3-jsonschema python3-lxml
-      python3-psutil)
+      python3-psutil
+      python3-distributed python3-dask)  # afar_bench closed-loop --backend dask (Debian's: numpy stays Debian's)
 
 missing=()
 for p in "${DEBS[@]}"; do
@@ -55,6 +56,8 @@ import numpy, sys
 assert numpy.__file__.startswith("/usr/lib/python3/dist-packages"), f"numpy from {numpy.__file__}: not Debian's"
 from gnuradio import gr, digital, blocks, channels, filter  # noqa: F401
 import pymavlink, sigmf, sklearn, scipy, zmq, matplotlib  # noqa: F401
+import dask, distributed  # noqa: F401
+assert distributed.__file__.startswith("/usr/lib/python3/dist-packages"), f"distributed from {distributed.__file__}"
 import afar_blocks.core  # noqa: F401
 print(f"setup: ok (GNU Radio {gr.version()}, numpy {numpy.__version__}, python {sys.version.split()[0]})")
 PY

@@ -6,9 +6,6 @@ are still identical (each mission is deterministic in its seed)."""
 import json
 import os
 import signal
-import subprocess
-import sys
-import time
 
 import pytest
 
@@ -29,43 +26,9 @@ def _strip(rows):
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    d = tmp_path_factory.mktemp("dask")
-    sched_file = d / "scheduler.json"
-    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", DASK_DISTRIBUTED__WORKER__DAEMON="False")
-    procs = []
-
-    def start(args, name):
-        log = open(d / f"{name}.log", "w")
-        p = subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT, env=env,
-                             start_new_session=True)
-        procs.append(p)
-        return p
-
-    start(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-           "--scheduler-file", str(sched_file)], "scheduler")
-    t_end = time.monotonic() + 60
-    while not sched_file.is_file() and time.monotonic() < t_end:
-        time.sleep(0.2)
-    assert sched_file.is_file(), (d / "scheduler.log").read_text()
-    time.sleep(0.3)
-    address = json.loads(sched_file.read_text())["address"]
-    assert address.startswith("tcp://127.0.0.1:")
-    workers = [start(["distributed.cli.dask_worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
-                      "--no-nanny", "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{i}"], f"worker{i}")
-               for i in range(2)]
-    from distributed import Client
-    with Client(address, timeout=60) as c:
-        c.wait_for_workers(2, timeout=120)
-    yield {"address": address, "workers": workers, "dir": d}
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    with bench.DaskCluster(2, tmp_path_factory.mktemp("dask")) as c:
+        assert c.address.startswith("tcp://127.0.0.1:")
+        yield c
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +38,7 @@ def local_rows():
 
 def test_cluster_runs_the_missions_like_joblib(cluster, local_rows):
     progress = bench.Progress(len(TASKS), enabled=False)
-    rows, meta = bench.run_on_dask(TASKS, cluster["address"], progress)
+    rows, meta = bench.run_on_dask(TASKS, cluster.address, progress)
     assert meta["backend"] == "dask" and meta["workers"] == 2 and meta["worker_threads"] == 2
     assert progress.done == len(TASKS)
     assert _strip(rows) == _strip(local_rows)  # bit for bit: same seeds, same missions
@@ -98,10 +61,10 @@ class _KillOnFirst(bench.Progress):
 
 
 def test_worker_killed_mid_campaign_loses_no_mission(cluster, local_rows):
-    victim = cluster["workers"][1]
+    victim = cluster.workers[1]
     assert victim.poll() is None
     progress = _KillOnFirst(len(TASKS), victim)
-    rows, _ = bench.run_on_dask(TASKS, cluster["address"], progress)
+    rows, _ = bench.run_on_dask(TASKS, cluster.address, progress)
     assert victim.poll() is not None  # it did die mid-campaign
     assert progress.done == len(TASKS)
     assert _strip(rows) == _strip(local_rows)

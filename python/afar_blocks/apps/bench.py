@@ -202,8 +202,10 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------------------ campaigns
-RAY_DROPPED = ("--backend ray is not supported: Ray does not install here without replacing Debian's numpy "
-               "(see the README, 'Running a campaign on a cluster'); use --backend dask")
+RAY_DROPPED = ("--backend ray is not supported: Ray is not a Debian package, and from PyPI it brings ray and seven "
+               "more packages over Debian's (requests, packaging, protobuf, ...) into .venv; it was never run "
+               "against a cluster here, so it is dropped (see the README, 'Running a campaign on a cluster'); "
+               "use --backend dask")
 
 
 def _channel_arg(args):
@@ -305,6 +307,71 @@ def run_on_dask(tasks, scheduler, progress: Progress, *, retries: int = 2) -> tu
         return out, meta
     finally:
         client.close()
+
+
+class DaskCluster:
+    """A real dask.distributed cluster on this machine, as separate processes on 127.0.0.1: ``dask-scheduler``
+    and ``n_workers`` ``dask-worker --nthreads 1 --no-nanny`` (a killed worker stays dead), from this
+    interpreter (so the workers import afar_blocks). For the tests and bench/bench_dask.py; a real campaign
+    starts them by hand on its nodes (README). ``address``; ``workers`` (the Popen objects); a context manager
+    that stops them."""
+
+    def __init__(self, n_workers: int, workdir, *, timeout_s: float = 120.0):
+        import subprocess
+        self.dir = Path(workdir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        sched_file = self.dir / "scheduler.json"
+        sched_file.unlink(missing_ok=True)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        self.procs = []
+
+        def start(args, name):
+            log = open(self.dir / f"{name}.log", "w")
+            p = subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT, env=env,
+                                 start_new_session=True)
+            log.close()
+            self.procs.append(p)
+            return p
+        try:
+            start(["distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                   "--scheduler-file", str(sched_file)], "scheduler")
+            t_end = time.monotonic() + timeout_s
+            while time.monotonic() < t_end:
+                try:
+                    self.address = json.loads(sched_file.read_text())["address"]
+                    break
+                except (OSError, ValueError, KeyError):
+                    time.sleep(0.2)
+            else:
+                raise RuntimeError(f"dask scheduler did not start: {(self.dir / 'scheduler.log').read_text()[-2000:]}")
+            self.workers = [start(["distributed.cli.dask_worker", self.address, "--nthreads", "1", "--no-nanny",
+                                   "--no-dashboard", "--host", "127.0.0.1", "--name", f"w{i}"], f"worker{i}")
+                            for i in range(int(n_workers))]
+            from dask.distributed import Client
+            with Client(self.address, timeout=timeout_s) as c:
+                c.wait_for_workers(int(n_workers), timeout=timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        import subprocess
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
 
 
 def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
