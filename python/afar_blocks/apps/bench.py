@@ -183,18 +183,19 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
     from ..sim.runner import draw_rover, run_mission
     rover = draw_rover(seed)
     cpu0 = time.process_time()
-    with threadpoolctl.threadpool_limits(1):
+    with threadpoolctl.threadpool_limits(1):  # the mission and its bound (position_crlb: matrix products)
         res = run_mission(make_strategy(strategy), rover=rover, seed=seed, filter_preset=filter_preset_for(strategy),
                           mission_cfg={"marks_s": list(marks), "live_every_s": 1e9, "map_every_s": 1e9},
                           channel=channel)
+        bounds = [_bound_at(res, mark) for mark in marks]
     rows = []
     from ..core.mission import mark_name
-    for mark in marks:
+    for mark, crlb in zip(marks, bounds):
         m = res["marks"].get(mark_name(mark))
         rows.append({"mission": seed, "strategy": strategy, "mark_s": float(mark),
                      "lat": m["lat"] if m else None, "lon": m["lon"] if m else None,
                      "sigma_m": m.get("sigma_m") if m else None, "error_m": m["error_m"] if m else None,
-                     "crlb_m": _bound_at(res, mark), "rover_lat": rover[0], "rover_lon": rover[1],
+                     "crlb_m": crlb, "rover_lat": rover[0], "rover_lon": rover[1],
                      "rover_in_drone_box": res["rover_in_drone_box"], "samples": res["filter_counts"]["samples"],
                      "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings",
                      "channel": res["channel_model"], "cpu_s": time.process_time() - cpu0})
