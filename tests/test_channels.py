@@ -126,6 +126,9 @@ def test_nan_and_wrong_shape_are_named():
     tw.readings(t, 100.0 + 0 * t, 0 * t, 40.0 + 0 * t)
     with pytest.raises(ChannelError, match=r"NanFar'.*nan at \d+ of \d+ positions \(first at e=350.0"):
         tw.readings(t, 350.0 + 0 * t, 0 * t, 40.0 + 0 * t)
+    # a NaN input (no heading yet on the ground) gives NaN out, as it always did: the caller's, not the model's
+    afar = make_channel("afar", (0.0, 0.0), seed=1)
+    assert np.isnan(ecn0(afar, [300.0], [54.0], [0.0], [np.nan], [0.0], [0.0])).all()
     with pytest.raises(ChannelError, match=r"'test_channels:WrongShape'.*shape \(2,\) for positions of shape \(3,\)"):
         make_channel("test_channels:WrongShape", (0.0, 0.0))
 

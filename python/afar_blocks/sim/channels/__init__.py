@@ -138,8 +138,8 @@ def make_channel(spec=None, rover=(0.0, 0.0), *, seed=0, frame=None, params: dic
 
 
 def ecn0(channel, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, *, t=None) -> np.ndarray:
-    """``channel.ecn0_db(...)``, checked: the broadcast shape of the positions and finite everywhere, or a
-    :class:`ChannelError` naming the model (what the twins call)."""
+    """``channel.ecn0_db(...)``, checked: the broadcast shape of the positions and finite wherever the inputs
+    are, or a :class:`ChannelError` naming the model (what the twins call)."""
     shape = np.broadcast(np.asarray(e), np.asarray(n), np.asarray(alt)).shape
     try:
         v = channel.ecn0_db(e, n, alt, yaw_deg, pitch_deg, roll_deg, t=t)
@@ -158,7 +158,12 @@ def ecn0(channel, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, *, t=None
         else:
             raise ChannelError(f"channel model {channel_name(channel)!r}: ecn0_db returned shape {v.shape} for "
                                f"positions of shape {shape}")
-    bad = ~np.isfinite(v)
+    # the model's fault only where its inputs were finite (a NaN attitude in, e.g. no heading yet on the ground,
+    # gives NaN out as it always did)
+    inputs_ok = np.ones(shape, bool)
+    for x in (e, n, alt, yaw_deg, pitch_deg, roll_deg):
+        inputs_ok &= np.broadcast_to(np.isfinite(np.asarray(x, float)), shape)
+    bad = ~np.isfinite(v) & inputs_ok
     if bad.any():
         i = int(np.flatnonzero(bad.ravel())[0])
         eb, nb, ab = (np.broadcast_to(np.asarray(x, float), shape).ravel()[i] for x in (e, n, alt))
