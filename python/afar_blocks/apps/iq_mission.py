@@ -303,11 +303,12 @@ class IqMission(gr.top_block):
         from .. import pn_sounder, twin_source
         twin_clock = self.clock
         if self.realtime:
-            self._build_realtime(seed, truth)
+            self._build_realtime(seed, truth, cfg.get("channel"))
             head = self.source
         else:
             self.twin = twin_source(self.rover[0], self.rover[1], seed=int(seed), clock=twin_clock, truth=truth,
-                                    max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True)
+                                    max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True,
+                                    channel=cfg.get("channel"))
             # Full chunks: GNU Radio would otherwise call work with whatever buffer space is free (a few
             # thousand samples), which halves the twin's speed.
             lvl = self.twin.logger.get_string_level()
@@ -357,12 +358,13 @@ class IqMission(gr.top_block):
                                           "heading_deg": st.heading_deg})
 
     # -- on the wall clock ---------------------------------------------------------------------------------
-    def _build_realtime(self, seed, truth):
+    def _build_realtime(self, seed, truth, channel=None):
         """The twin's core in a wall-clock producer thread (realtime_source): it makes the samples as their time
         comes on the mission's WallClock and drops what the sounder does not take, as a B210 does."""
         from .. import realtime_source
         from ..sim.twin_iq import IqTwin
-        self.twin = IqTwin(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now())
+        self.twin = IqTwin(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now(),
+                           channel=channel or None)
         self.latencies = []   # (t of the reading, latency s)
         self.overflow_log = []
 
