@@ -141,12 +141,15 @@ class RawPeer:
     autopilot that records everything the bridge sends), or a client of the emulator.
 
     As an autopilot (``autopilot=True``) it sends a HEARTBEAT (quadrotor, ArduPilot, GUIDED, armed) every
-    ``hb_period`` wall seconds from sysid 1/compid 1, answers every COMMAND_LONG with ACCEPTED and keeps every
+    ``hb_period`` wall seconds from sysid 1/compid 1, and at 20 Hz GLOBAL_POSITION_INT with, at 2 Hz, what
+    says "ready to arm" (GPS_RAW_INT 3D fix, EKF_STATUS_REPORT with an absolute position, SYS_STATUS with the
+    pre-arm bit healthy) unless ``ready=False``; answers every COMMAND_LONG with ACCEPTED and keeps every
     message it decodes in ``received`` (in arrival order) with the raw bytes in ``raw``."""
 
     def __init__(self, *, autopilot: bool = True, hb_period: float = 0.2, sysid: int = 1, compid: int = 1,
-                 connect: str | None = None):
+                 connect: str | None = None, ready: bool = True):
         self.mav = new_mavlink(sysid, compid)
+        self.ready = ready
         self.parser = new_mavlink(0, 0)
         self.autopilot = autopilot
         self.hb_period = hb_period
@@ -175,6 +178,7 @@ class RawPeer:
     def _run(self):
         next_hb = 0.0
         next_pos = 0.0
+        next_ready = 0.0
         t0 = time.monotonic()
         while not self._stop.is_set():
             if self.conn is None:
@@ -194,6 +198,15 @@ class RawPeer:
                 la, lo, alt = self.position
                 self.send(self.mav.global_position_int_encode(int((now - t0) * 1000), la, lo, alt + 100000, alt,
                                                               0, 0, 0, 0))
+            if self.autopilot and self.ready and now >= next_ready:
+                next_ready = now + 0.5
+                la, lo, alt = self.position
+                self.send(self.mav.gps_raw_int_encode(int(now * 1e6), M.GPS_FIX_TYPE_3D_FIX, la, lo, alt, 70, 120,
+                                                      0, 0, 12))
+                self.send(self.mav.ekf_status_report_encode(M.EKF_ATTITUDE | M.EKF_POS_HORIZ_ABS |
+                                                            M.EKF_PRED_POS_HORIZ_ABS, 0.1, 0.1, 0.1, 0.1, 0.1))
+                bits = M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK
+                self.send(self.mav.sys_status_encode(bits, bits, bits, 200, 12600, 100, 90, 0, 0, 0, 0, 0, 0))
             while self.extra_out:
                 self.send_raw(self.extra_out.pop(0))
             r, _, _ = select.select([self.conn], [], [], 0.01)

@@ -119,7 +119,8 @@ def test_vehicle_gone_and_back_reconnects_and_asks_for_the_streams_again():
             with VehicleSim(addr, clock=clock) as v:
                 assert wait_until(lambda: b.link_up, 5)
                 assert wait_until(lambda: v.stats()["streams"].get(M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT) == 0.1, 5)
-                assert v.stats().get("stream_requests") >= 6  # 6 intervals, asked again if positions pause
+                # the 6 intervals this emulator streams accepted (asked again if the positions pause)
+                assert wait_until(lambda: v.stats().get("stream_requests", 0) >= 6, 5)
                 n = len(rec.telemetry)
                 assert wait_until(lambda: len(rec.telemetry) >= n + 20, 5)
             assert wait_until(lambda: not b.link_up, 5)  # the socket closed: reported at once
