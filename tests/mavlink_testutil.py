@@ -273,3 +273,97 @@ class RawPeer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class CaptureReplay:
+    """One side of a real MAVLink capture (``.tlog``: ArduCopter SITL in ../shared/data/ardupilot-sitl) served
+    as a TCP server on 127.0.0.1, each packet's bytes unchanged and at its recorded moment, ``speed`` times as
+    fast (the capture's own time_boot_ms stamps are untouched, so a bridge on ``clock="vehicle"`` follows the
+    replay at that speed). ``sysid``: whose packets are replayed (the autopilot's); ``t_end``: stop after this
+    many capture seconds. Whatever the client sends is read and kept (``received``) but not answered."""
+
+    def __init__(self, path, speed: float, *, sysid: int = 1, t_end: float | None = None):
+        from pymavlink import mavutil
+        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        self.packets = []  # (capture time s, raw bytes, message)
+        t0 = None
+        while True:
+            m = conn.recv_match()
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA" or m.get_srcSystem() != sysid:
+                continue
+            t0 = m._timestamp if t0 is None else t0
+            if t_end is not None and m._timestamp - t0 > t_end:
+                break
+            self.packets.append((m._timestamp, bytes(m.get_msgbuf()), m))
+        conn.close()
+        self.t0 = self.packets[0][0]
+        self.speed = float(speed)
+        self.received = []
+        self.sent = 0
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._parser = new_mavlink(0, 0)
+        self.lsock = socket.socket()
+        self.lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.lsock.bind(("127.0.0.1", 0))
+        self.lsock.listen(1)
+        self.address = f"tcp:127.0.0.1:{self.lsock.getsockname()[1]}"
+        self.wall0 = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def messages(self, typ=None):
+        return [(ts - self.t0, m) for ts, _b, m in self.packets if typ is None or m.get_type() == typ]
+
+    def _drain(self, conn):
+        while True:
+            r, _, _ = select.select([conn], [], [], 0)
+            if not r:
+                return
+            try:
+                data = conn.recv(65536)
+            except OSError:
+                return
+            if not data:
+                return
+            self.received += self._parser.parse_buffer(data) or []
+
+    def _run(self):
+        r, _, _ = select.select([self.lsock], [], [], 30)
+        if not r:
+            return
+        conn, _ = self.lsock.accept()
+        self.wall0 = time.monotonic()
+        try:
+            for ts, raw, _m in self.packets:
+                if self._stop.is_set():
+                    return
+                due = self.wall0 + (ts - self.t0) / self.speed
+                while True:
+                    left = due - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._drain(conn)
+                    time.sleep(min(left, 0.005))
+                conn.sendall(raw)
+                self.sent += 1
+            self.done.set()
+            while not self._stop.wait(0.02):
+                self._drain(conn)
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(3)
+        self.lsock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

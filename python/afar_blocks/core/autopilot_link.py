@@ -557,10 +557,28 @@ class AutopilotLink:
                 self._on_armed()
         self._check_observed()
 
+    def _vehicle_time(self, tb: float):
+        """Feed the vehicle clock; when the bridge runs on it and it jumps (its first time stamp: 0 -> the
+        autopilot's time since boot; a reboot), move the link's timers with it, so that the jump does not read
+        as a silence of the heartbeat."""
+        vc = self.vehicle_clock
+        if self.clock is not vc:
+            vc.update(tb)
+            return
+        before, boots, synced = vc.now(), vc.reboots, vc.synced
+        vc.update(tb)
+        if synced and boots == vc.reboots:
+            return
+        shift = vc.now() - before
+        for name in ("_last_hb_t", "_streams_requested_t", "_tx_hb_t", "_started_t", "_down_since"):
+            v = getattr(self, name)
+            if v is not None:
+                setattr(self, name, v + shift)
+
     def _on_global_position_int(self, m):
         now = self.clock.now()
         tb = m.time_boot_ms / 1000.0
-        self.vehicle_clock.update(tb)
+        self._vehicle_time(tb)
         if self.clock is self.vehicle_clock:
             now = self.clock.now()
         self._last_pos_t = now
@@ -578,7 +596,7 @@ class AutopilotLink:
                 self._count("callback_errors")
 
     def _on_attitude(self, m):
-        self.vehicle_clock.update(m.time_boot_ms / 1000.0)
+        self._vehicle_time(m.time_boot_ms / 1000.0)
         self._att = (m.roll, m.pitch, m.yaw)
 
     def _on_gps_raw_int(self, m):
@@ -622,7 +640,7 @@ class AutopilotLink:
 
     def _on_system_time(self, m):
         tb = m.time_boot_ms / 1000.0
-        self.vehicle_clock.update(tb)
+        self._vehicle_time(tb)
         if m.time_unix_usec > 0:
             self.vehicle_clock.unix_offset = m.time_unix_usec / 1e6 - tb
 
