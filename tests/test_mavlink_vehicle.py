@@ -52,7 +52,7 @@ class Client:
 
 @pytest.fixture
 def sim():
-    v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K)).start()
+    v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K), ready_delay_s=0).start()
     c = Client(v.address)
     try:
         yield v, c
@@ -64,11 +64,14 @@ def sim():
 def test_ardupilot_answers_and_refusals(sim):
     v, c = sim
     R = M
-    # without a 3D fix: no arming, no GPS modes
+    # without a 3D fix: no arming; a GPS mode is accepted while disarmed (ArduCopter leaves it to the arming
+    # checks), and then arming needs a position estimate too
     v.gps_dropout(1e6)
     assert c.cmd(R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == R.MAV_RESULT_FAILED
-    assert wait_until(lambda: "PreArm: Need 3D Fix" in c.texts(), 2)
-    assert c.mode(4) == R.MAV_RESULT_FAILED
+    assert wait_until(lambda: "Arm: Need 3D Fix" in c.texts(), 2)
+    assert c.mode(4) == R.MAV_RESULT_ACCEPTED
+    assert c.cmd(R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == R.MAV_RESULT_FAILED
+    assert c.mode(0) == R.MAV_RESULT_ACCEPTED
     v.gps_restore()
     assert wait_until(lambda: v.state().gps_fix == 3, wall(1))
     # commands it does not know, bad arguments
@@ -148,13 +151,13 @@ def test_auto_disarm_on_the_ground(sim):
     assert wait_until(lambda: not v.state().armed, wall(P.disarm_delay + 2))
     # timed on the vehicle's own clock: from the arming command to its "Disarming" message
     t_arm = [tb for tb, cmd, p in v.commands_received if cmd == M.MAV_CMD_COMPONENT_ARM_DISARM][-1]
-    t_dis = [tb for tb, sev, text in v.events if "auto disarm" in text][-1]
+    t_dis = [tb for tb, sev, text in v.events if text == "Disarming motors"][-1]
     assert t_dis - t_arm == pytest.approx(P.disarm_delay, abs=1.5 / P.physics_hz)
 
 
 def test_bridge_retries_temporarily_rejected_and_gives_up_on_denied():
     clock = ScaledClock(K)
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock) as v:
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, ready_delay_s=0) as v:
         rec = Recorder()
         with AutopilotBridge(v.address, clock=clock, on_status=rec.on_status, command_timeout_s=3.0) as b:
             assert wait_until(lambda: b.link_up, 10)
@@ -182,7 +185,7 @@ def test_bridge_retries_temporarily_rejected_and_gives_up_on_denied():
 def test_runs_on_a_simclock_driven_by_the_caller():
     """The twin's way: one SimClock for everything, advanced by the driver faster than real time."""
     clock = SimClock()
-    v = VehicleSim("tcp:127.0.0.1:0", clock=clock, seed=5).start()
+    v = VehicleSim("tcp:127.0.0.1:0", clock=clock, seed=5, ready_delay_s=0).start()
     rec = Recorder()
     b = AutopilotBridge(v.address, clock=clock, on_status=rec.on_status, on_telemetry=rec.on_telemetry,
                         command_timeout_s=2.0).start()
@@ -217,7 +220,7 @@ def test_runs_on_a_simclock_driven_by_the_caller():
 
 def test_signing_key_required_when_set():
     clock = ScaledClock(K)
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock, signing_key="afar test key") as v:
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, signing_key="afar test key", ready_delay_s=0) as v:
         rec = Recorder()
         with AutopilotBridge(v.address, clock=clock, on_status=rec.on_status, signing_key="afar test key",
                              command_timeout_s=2.0) as b:
@@ -234,7 +237,7 @@ def test_signing_key_required_when_set():
 
 def _offline_flight(seed):
     """The same inputs at the same physics steps, no socket, no thread: the trajectory must repeat exactly."""
-    v = VehicleSim("tcp:127.0.0.1:0", seed=seed)
+    v = VehicleSim("tcp:127.0.0.1:0", seed=seed, ready_delay_s=0)
     mav = __import__("afar_blocks.core.mavlink_transport", fromlist=["x"]).new_mavlink(255, 190)
     script = {1: mav.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 4, 0, 0, 0, 0, 0),
               2: mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0),

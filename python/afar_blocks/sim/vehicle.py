@@ -1,172 +1,64 @@
-"""An ArduCopter-like MAVLink vehicle for the tests and the digital twin (pure Python, no GNU Radio).
+"""The emulated ArduCopter on a MAVLink socket, for the tests, the digital twin and ground-station scripts.
 
-:class:`VehicleSim` speaks MAVLink 2 (ardupilotmega dialect) over a real socket exactly where ArduPilot's SITL
-would (``tcp:127.0.0.1:5760`` as a server by default; ``udpin:``/``udpout:`` and serial too), and behaves like
-ArduCopter 4.x for everything a companion computer or a ground-station script uses:
+:class:`VehicleSim` is the MAVLink server half of the emulator (the copter itself -- physics, readiness, modes,
+fence, failsafe -- is :class:`afar_blocks.sim.copter.Copter`; what each message says is
+:mod:`afar_blocks.sim.vehicle_messages`). It speaks MAVLink 2 (ardupilotmega dialect) over a real socket where
+ArduCopter 4.5.6 SITL would (``tcp:127.0.0.1:5760`` as a server by default; ``udpin:``/``udpout:`` too), and
+answers as SITL does in the captures of ``../shared/data/ardupilot-sitl/``:
 
-- HEARTBEAT at 1 Hz from system 1, component 1: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA, the copter
-  custom modes (STABILIZE 0, ALT_HOLD 2, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9, POSHOLD 16, BRAKE 17), the
-  armed flag in base_mode;
-- arming with ArduPilot's refusals (no 3D fix, mode not armable, battery low) answered MAV_RESULT_FAILED with a
-  STATUSTEXT, disarming refused in flight unless forced, auto-disarm DISARM_DELAY s after arming without a
-  take-off, and disarm on landing;
-- MAV_CMD_NAV_TAKEOFF (GUIDED, armed, on the ground), the climb at WPNAV_SPEED_UP;
-- SET_POSITION_TARGET_GLOBAL_INT in GUIDED while flying (ignored otherwise, and when malformed), flown with the
-  speed (WPNAV_SPEED, or MAV_CMD_DO_CHANGE_SPEED's, which entering GUIDED resets) and WPNAV_ACCEL limits, the
-  climb/descent limits, and yaw at a limited rate (facing the target when no yaw is given);
-- RTL (climb to RTL_ALT or stay higher, return, loiter RTL_LOIT_TIME, land) and LAND (WPNAV_SPEED_DN, then
-  LAND_SPEED under LAND_ALT_LOW);
-- COMMAND_ACK as ArduPilot answers: ACCEPTED, FAILED (mode change or arming refused, take-off not possible),
-  DENIED (unknown message id in SET_MESSAGE_INTERVAL), UNSUPPORTED (commands it does not know);
-  SET_MODE is answered with an ACK for command 11 as ArduPilot does;
-- streams at the intervals asked by MAV_CMD_SET_MESSAGE_INTERVAL (or REQUEST_DATA_STREAM): HEARTBEAT,
-  SYS_STATUS, SYSTEM_TIME, GPS_RAW_INT, ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, VFR_HUD,
-  HOME_POSITION, EXTENDED_SYS_STATE; before any request the position/attitude/status streams run at
-  ``default_stream_hz``; PARAM_* for a few parameters, MISSION_COUNT 0, AUTOPILOT_VERSION;
-- a GPS/EKF position error (a slow Gauss-Markov process, plus white jitter on GPS_RAW_INT), a battery that
-  drains with the current drawn, and SYSTEM_TIME.
+- HEARTBEAT at 1 Hz regardless; other messages only when asked (SITL streams nothing unasked):
+  REQUEST_DATA_STREAM by ArduCopter's stream groups (all, 4 Hz: ~25 types at 4 Hz), SET_MESSAGE_INTERVAL per
+  message (ACKed per message id; it overrides the group's rate), GET_MESSAGE_INTERVAL, REQUEST_MESSAGE;
+- COMMAND_ACK for every command: ACCEPTED, FAILED (with ArduPilot's "Arm: ..." texts before readiness),
+  DENIED, UNSUPPORTED; SET_MODE acknowledged as command 11;
+- GPS_GLOBAL_ORIGIN and HOME_POSITION when the EKF origin is set and again on arming;
+- PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET -> PARAM_VALUE with ArduPilot's types (and its quirk:
+  the echo of a write equal to the default says REAL32);
+- the fence mission protocol: MISSION_COUNT -> MISSION_REQUEST (not _INT, as ArduPilot asks) per item ->
+  MISSION_ITEM_INT -> MISSION_ACK, "Fence Indexed OK" and PARAM_VALUE FENCE_TOTAL; read-back with
+  MISSION_REQUEST_LIST / MISSION_REQUEST(_INT); MISSION_CLEAR_ALL; MAV_CMD_DO_FENCE_ENABLE;
+- SET_POSITION_TARGET_GLOBAL_INT in GUIDED while flying (ignored otherwise; outside the enabled fence silently
+  refused), echoed as POSITION_TARGET_GLOBAL_INT; heartbeats from SYSID_MYGCS feed the GCS failsafe.
 
-Physics are deterministic: fixed steps of ``1/physics_hz`` s of mission time, seeded noise, commands applied
-between steps. The vehicle follows the :class:`~afar_blocks.core.clock.Clock` it is given (WallClock for real
-time, ScaledClock(K) for K times real time, SimClock for the twin's shared simulated clock); when the clock is
-ahead it steps as fast as it can (``lag_s`` tells how far behind it is).
-
-Fault hooks for the tests and the twin: :meth:`VehicleSim.pause`/:meth:`VehicleSim.resume` (the link goes silent
-and input is ignored; the vehicle flies on), :meth:`VehicleSim.gps_dropout` (no fix for a while: GPS_RAW_INT
-says so and the position estimate dead-reckons and drifts), :meth:`VehicleSim.inject_ack` (answer the next
-commands with a chosen result). The true state: :meth:`VehicleSim.state` and :meth:`VehicleSim.state_at`.
+The vehicle follows the :class:`~afar_blocks.core.clock.Clock` it is given (WallClock for real time,
+ScaledClock(K) for K times real time, SimClock for the twin's shared clock); when the clock is ahead it steps as
+fast as it can (``lag_s`` tells how far behind it is). Fault hooks: :meth:`VehicleSim.pause`/:meth:`resume`
+(the link goes silent and input is ignored; the vehicle flies on), :meth:`gps_dropout`, :meth:`inject_ack`.
 """
 from __future__ import annotations
 
 import collections
 import math
-import random
 import select
 import threading
 import time
-from dataclasses import asdict, dataclass, fields, replace
 
 from ..core.clock import Clock, WallClock
-from ..core.field import AFAR_LAUNCH
-from ..core.geodesy import metres_per_degree
 from ..core.jsonlog import JsonLinesWriter
-from ..core.mavlink_transport import (TransportClosed, mavlink2, new_mavlink, open_transport, pack,
-                                      parse_connection, reset_parser)
+from ..core.mavlink_transport import TransportClosed, new_mavlink, open_transport, pack, parse_connection, reset_parser
+from . import vehicle_messages as msgs
+from .copter import (ALT_HOLD, ARMABLE_MODES, AUTO, BRAKE, DEFAULT_HOME, FORCE_DISARM, GPS_MODES, GUIDED,  # noqa: F401
+                     KNOWN_MODES, LAND, LOITER, MODE_NAMES, PARAMS, POSHOLD, RTL, STABILIZE, TAKEOFF_MODES, Copter,
+                     M, ParamSpec, VehicleParams, VehicleState, param_default)
+from .vehicle_messages import ONE_SHOT, STREAM_GROUPS, STREAMABLE
 
-M = mavlink2
-G = 9.80665
-
-STABILIZE, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, LAND, POSHOLD, BRAKE = 0, 2, 3, 4, 5, 6, 9, 16, 17
-MODE_NAMES = {STABILIZE: "STABILIZE", ALT_HOLD: "ALT_HOLD", AUTO: "AUTO", GUIDED: "GUIDED", LOITER: "LOITER",
-              RTL: "RTL", LAND: "LAND", POSHOLD: "POSHOLD", BRAKE: "BRAKE"}
-KNOWN_MODES = set(MODE_NAMES)
-GPS_MODES = {AUTO, GUIDED, LOITER, RTL, POSHOLD, BRAKE}
-ARMABLE_MODES = {STABILIZE, ALT_HOLD, GUIDED, LOITER, POSHOLD}
-TAKEOFF_MODES = {GUIDED, LOITER, ALT_HOLD, POSHOLD}
-
-DEFAULT_HOME = (AFAR_LAUNCH[0], AFAR_LAUNCH[1], 100.0, 0.0)  # Lake Wheeler launch point; AMSL altitude nominal
-
-# Messages the vehicle can stream (SET_MESSAGE_INTERVAL accepts these; others are DENIED).
-STREAMABLE = {M.MAVLINK_MSG_ID_HEARTBEAT, M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_SYSTEM_TIME,
-              M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_ATTITUDE, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-              M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, M.MAVLINK_MSG_ID_VFR_HUD, M.MAVLINK_MSG_ID_HOME_POSITION,
-              M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE}
-ONE_SHOT = STREAMABLE | {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
-DEFAULT_STREAMS = (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT, M.MAVLINK_MSG_ID_ATTITUDE,
-                   M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_VFR_HUD)
-# REQUEST_DATA_STREAM groups, as ArduPilot maps them
-DATA_STREAMS = {2: (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
-                6: (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
-                10: (M.MAVLINK_MSG_ID_ATTITUDE,), 11: (M.MAVLINK_MSG_ID_VFR_HUD,),
-                12: (M.MAVLINK_MSG_ID_SYSTEM_TIME,)}
-FORCE_DISARM = 21196
+M = M
+DEFAULT_STREAMS = (msgs.ID["SYS_STATUS"], msgs.ID["GPS_RAW_INT"], msgs.ID["ATTITUDE"],
+                   msgs.ID["GLOBAL_POSITION_INT"], msgs.ID["VFR_HUD"])
+DATA_STREAMS = STREAM_GROUPS  # the old name
+FENCE = M.MAV_MISSION_TYPE_FENCE
 
 
-@dataclass
-class VehicleParams:
-    """ArduCopter parameters (SI units here; PARAM_* on the wire in ArduPilot's units) and emulator settings."""
-
-    wpnav_speed: float = 10.0      # WPNAV_SPEED, m/s (ArduCopter 4.x default 1000 cm/s)
-    wpnav_accel: float = 2.5       # WPNAV_ACCEL, m/s^2
-    speed_up: float = 2.5          # WPNAV_SPEED_UP, m/s
-    speed_dn: float = 1.5          # WPNAV_SPEED_DN, m/s
-    accel_z: float = 2.5           # PSC_ACCZ_MAX-like vertical acceleration limit, m/s^2
-    land_speed: float = 0.5        # LAND_SPEED, m/s
-    land_alt_low: float = 10.0     # LAND_ALT_LOW, m
-    rtl_alt: float = 15.0          # RTL_ALT, m
-    rtl_loit_time: float = 5.0     # RTL_LOIT_TIME, s
-    rtl_speed: float = 0.0         # RTL_SPEED, m/s (0: WPNAV_SPEED)
-    yaw_rate: float = 60.0         # ATC_SLEW_YAW-like yaw rate, deg/s
-    disarm_delay: float = 10.0     # DISARM_DELAY, s
-    battery_mah: float = 5200.0    # BATT_CAPACITY
-    battery_cells: int = 4
-    hover_current_a: float = 16.0
-    drag_per_s: float = 0.3        # tilt needed to hold a speed: a_drag = drag * v
-    gps_noise_m: float = 0.5       # 1-sigma per horizontal axis of the position estimate's (slow) error
-    gps_noise_tau_s: float = 30.0  # its correlation time
-    gps_jitter_m: float = 0.3      # white noise added on GPS_RAW_INT only
-    alt_noise_m: float = 0.15      # 1-sigma of the (slow) altitude error
-    dead_reckon_mps: float = 0.15  # 1-sigma per axis of the drift rate while the GPS is out
-    gps_fix_delay_s: float = 0.0   # time after boot before the first 3D fix
-    ekf_failsafe_s: float | None = None  # land after this long without GPS in flight (ArduCopter's EKF
-    #                                      failsafe); None: keep flying on dead reckoning
-    physics_hz: float = 50.0
-    default_stream_hz: float = 4.0  # position/attitude/status streams before any request (0: only heartbeat)
-    satellites: int = 12
-
-
-# PARAM name -> (VehicleParams field, scale from the wire value, writable)
-PARAMS = {"WPNAV_SPEED": ("wpnav_speed", 0.01, True), "WPNAV_ACCEL": ("wpnav_accel", 0.01, True),
-          "WPNAV_SPEED_UP": ("speed_up", 0.01, True), "WPNAV_SPEED_DN": ("speed_dn", 0.01, True),
-          "LAND_SPEED": ("land_speed", 0.01, True), "LAND_ALT_LOW": ("land_alt_low", 0.01, True),
-          "RTL_ALT": ("rtl_alt", 0.01, True), "RTL_LOIT_TIME": ("rtl_loit_time", 0.001, True),
-          "RTL_SPEED": ("rtl_speed", 0.01, True), "DISARM_DELAY": ("disarm_delay", 1.0, True),
-          "ATC_SLEW_YAW": ("yaw_rate", 0.01, True), "BATT_CAPACITY": ("battery_mah", 1.0, True),
-          "SYSID_THISMAV": (None, 1.0, False)}
-
-
-@dataclass(frozen=True)
-class VehicleState:
-    """The vehicle's true state (no GPS error): what the twin's channel and the tests compare against."""
-
-    t: float            # mission clock time of this state
-    t_boot: float       # time since the vehicle booted (what time_boot_ms carries)
-    lat: float
-    lon: float
-    alt_m: float        # above home
-    alt_amsl_m: float
-    east_m: float       # about home
-    north_m: float
-    vn_mps: float
-    ve_mps: float
-    vd_mps: float
-    heading_deg: float
-    roll_deg: float
-    pitch_deg: float
-    armed: bool
-    mode: str
-    custom_mode: int
-    landed: bool
-    gps_fix: int
-    battery_pct: float
-    voltage_v: float
-
-    def as_dict(self) -> dict:
-        return asdict(self)
-
-
-def _wrap180(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
-
-
-class VehicleSim:
-    """The emulated vehicle (see the module docstring).
+class VehicleSim(Copter):
+    """The emulated vehicle (see the module docstring and :class:`~afar_blocks.sim.copter.Copter`).
 
     ``listen``: where to serve MAVLink (``tcp:HOST:PORT`` listens like SITL; port 0 picks a free one, see
     :attr:`address`; ``udpin:HOST:PORT`` binds and answers whoever speaks; ``udpout:HOST:PORT`` sends to a
     ground station listening there). ``home``: (lat, lon, AMSL altitude m, heading deg). ``clock``: the
-    mission clock to follow. ``seed``: the GPS noise. ``truth_log``/``truth_hz``: optional JSON lines of the true
-    state. ``on_send``: optional callback (message type, time_boot_s, time.monotonic()) for every message sent.
+    mission clock to follow. ``seed``: the GPS noise. ``sysid``: SYSID_THISMAV. ``truth_log``/``truth_hz``:
+    optional JSON lines of the true state. ``on_send``: optional callback (message type, time_boot_s,
+    time.monotonic()) for every message sent. Other keywords: :class:`VehicleParams` fields (e.g.
+    ``ready_delay_s=0`` for a vehicle ready at once).
     """
 
     def __init__(self, listen: str = "tcp:127.0.0.1:5760", *, clock: Clock | None = None,
@@ -177,46 +69,35 @@ class VehicleSim:
         self.clock = clock if clock is not None else WallClock()
         if not isinstance(self.clock, Clock):
             raise ValueError("clock must be a Clock")
-        p = params if params is not None else VehicleParams()
-        bad = [k for k in param_overrides if k not in {f.name for f in fields(VehicleParams)}]
-        if bad:
-            raise ValueError(f"unknown vehicle parameter(s): {', '.join(bad)}")
-        self.params = replace(p, **param_overrides)
-        if not self.params.physics_hz > 0:
-            raise ValueError("physics_hz must be positive")
-        if len(home) == 3:
-            home = (*home, 0.0)
-        lat0, lon0, alt0, hdg0 = (float(v) for v in home)
-        if not (math.isfinite(lat0) and math.isfinite(lon0) and -90 < lat0 < 90 and -180 <= lon0 <= 180
-                and math.isfinite(alt0) and math.isfinite(hdg0)):
-            raise ValueError(f"bad home {home!r}: expected LAT,LON,ALT,HEADING")
-        self.home = (lat0, lon0, alt0, hdg0 % 360.0)
-        self._m_lat, self._m_lon = metres_per_degree(lat0)
+        if not (isinstance(sysid, int) and 1 <= sysid <= 255):
+            raise ValueError(f"sysid must be an integer 1..255, got {sysid!r}")
         self.sysid, self.compid = int(sysid), int(compid)
+        self._lock = threading.RLock()
+        self._thread = None
+        self._init_copter(home, seed, params, history_s, param_overrides)
         self._signing_key = signing_key
         self._mav = new_mavlink(self.sysid, self.compid, signing_key)
-        self._rng = random.Random(seed)
-        self.seed = seed
-        self.dt = 1.0 / self.params.physics_hz
         self._unix_epoch = time.time() if unix_epoch is None else float(unix_epoch)
         self._truth_path = truth_log
         self._truth_every = max(1, int(round(self.params.physics_hz / truth_hz))) if truth_hz > 0 else 0
         self._truth = None
         self.on_send = on_send
         self.capture = None  # offline use: a callable that receives every message the vehicle would send
-        self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._thread = None
         self._tr = None
         self._tr_gen = 0
         self._paused = False
+        self._wall_t0 = time.monotonic()
         self._inject = collections.defaultdict(collections.deque)
-        self.counters = collections.Counter()
         self.received_targets = collections.deque(maxlen=20000)
         self.commands_received = collections.deque(maxlen=5000)
-        self.events = collections.deque(maxlen=5000)  # (t_boot, severity, text) of every STATUSTEXT
-        self._history = collections.deque(maxlen=max(10, int(history_s * self.params.physics_hz)))
-        self._reset_vehicle()
+        self.home_reported = self.home[:3]
+        self._upload = None      # fence upload under way: {"count", "items", "src"}
+        self._group_hz = {}      # REQUEST_DATA_STREAM rates per group
+        self._interval = {}      # SET_MESSAGE_INTERVAL per message: seconds, or None (disabled)
+        self._streams = {}
+        self._next_due = {}
+        self._recompute_streams()
 
     # -- public API ------------------------------------------------------------------------------------------
     def start(self) -> "VehicleSim":
@@ -228,8 +109,8 @@ class VehicleSim:
         if self._truth_path and self._truth is None:
             self._truth = JsonLinesWriter(self._truth_path)
         self._stop.clear()
-        self._clock_t0 = self.clock.now()
-        self._t_clock = self._clock_t0
+        self._clock_t0 = self.clock.now() - self._tb
+        self._t_clock = self._clock_t0 + self._tb
         self._wall_t0 = time.monotonic()
         self._thread = threading.Thread(target=self._run, name="afar-vehicle-sim", daemon=True)
         self._thread.start()
@@ -279,96 +160,11 @@ class VehicleSim:
     def paused(self) -> bool:
         return self._paused
 
-    def gps_dropout(self, duration_s: float) -> None:
-        """No GPS fix for ``duration_s`` s of mission time from now (extends a dropout under way)."""
-        if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s >= 0):
-            raise ValueError("duration_s must be a finite number >= 0")
-        with self._lock:
-            end = self._tb + float(duration_s)
-            if end > self._drop_until:
-                if self._drop_until <= self._tb:
-                    self._drop_start_t = self._tb
-                    self._dr_v = (self._rng.gauss(0, self.params.dead_reckon_mps),
-                                  self._rng.gauss(0, self.params.dead_reckon_mps))
-                self._drop_until = end
-
-    def gps_restore(self) -> None:
-        """End a GPS dropout now."""
-        with self._lock:
-            self._drop_until = min(self._drop_until, self._tb)
-
     def inject_ack(self, command: int, result: int, count: int = 1) -> None:
         """Answer the next ``count`` COMMAND_LONG/INTs with this command id with ``result`` (without acting)."""
         with self._lock:
             for _ in range(int(count)):
                 self._inject[int(command)].append(int(result))
-
-    def set_state(self, lat: float, lon: float, alt_m: float, heading_deg: float = 0.0, *, mode: str = "GUIDED",
-                  armed: bool | None = None) -> VehicleState:
-        """Put the vehicle at (lat, lon, alt_m above home) facing ``heading_deg``, at rest, in ``mode``: airborne
-        (armed, holding that position) when ``alt_m`` > 0.5 m, else landed (disarmed unless ``armed``). For a
-        mission resumed from its log. Only before :meth:`start` (or on a vehicle stepped offline)."""
-        if self._thread is not None and self._thread.is_alive():
-            raise RuntimeError("set_state() is for a vehicle that is not started")
-        vals = (lat, lon, alt_m, heading_deg)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
-            raise ValueError(f"set_state needs finite lat, lon, alt_m, heading_deg, got {vals}")
-        code = {v: k for k, v in MODE_NAMES.items()}.get(str(mode).upper())
-        if code is None:
-            raise ValueError(f"unknown mode {mode!r} (one of {', '.join(MODE_NAMES.values())})")
-        with self._lock:
-            self._e = (float(lon) - self.home[1]) * self._m_lon
-            self._n = (float(lat) - self.home[0]) * self._m_lat
-            self._u = max(0.0, float(alt_m))
-            self._ve = self._vn = self._vu = self._ae = self._an = 0.0
-            self._yaw = float(heading_deg) % 360.0
-            self._yaw_target = None
-            self._face_target = False
-            self._takeoff_alt = None
-            self._rtl_phase = None
-            self._mode = code
-            airborne = self._u > 0.5
-            self._landed = not airborne
-            self._armed = bool(airborne if armed is None else armed)
-            self._arm_t = self._tb if self._armed else None
-            self._target = (self._e, self._n, self._u) if airborne else None
-            if code == RTL:
-                self._rtl_phase = "climb"
-                self._rtl_alt_now = max(self._u, self.params.rtl_alt)
-            self._history.clear()
-            self._history.append((self._t_clock, self._e, self._n, self._u, 0.0, 0.0, 0.0, self._yaw, 0.0, 0.0,
-                                  (self._armed, MODE_NAMES[code], code, self._landed, 3 if self._gps_ok() else 1,
-                                   self._battery_pct(), self._voltage())))
-            return self._state_locked()
-
-    def state(self) -> VehicleState:
-        """The true state now (thread-safe)."""
-        with self._lock:
-            return self._state_locked()
-
-    def state_at(self, t: float) -> VehicleState | None:
-        """The true state at mission time ``t`` (interpolated between physics steps over the last
-        ``history_s``); None if ``t`` is not covered. Position, velocity and attitude are interpolated; the
-        discrete fields are those of the step before."""
-        with self._lock:
-            h = self._history
-            if not h or t < h[0][0] or t > h[-1][0]:
-                return self._state_locked() if h and abs(t - h[-1][0]) < 1e-9 else None
-            lo, hi = 0, len(h) - 1
-            while hi - lo > 1:
-                mid = (lo + hi) // 2
-                if h[mid][0] <= t:
-                    lo = mid
-                else:
-                    hi = mid
-            a, b = h[lo], h[hi]
-            w = 0.0 if b[0] == a[0] else (t - a[0]) / (b[0] - a[0])
-            v = [a[i] + w * (b[i] - a[i]) for i in range(1, 10)]
-            v[6] = (a[7] + w * _wrap180(b[7] - a[7])) % 360.0
-            st = a[10]
-        e, n, u, vn, ve, vd, hdg, roll, pitch = v
-        return VehicleState(t, t - self._clock_t0, self.home[0] + n / self._m_lat, self.home[1] + e / self._m_lon,
-                            u, self.home[2] + u, e, n, vn, ve, vd, hdg, roll, pitch, *st)
 
     def step(self, n: int = 1) -> VehicleState:
         """Advance the physics ``n`` fixed steps without the thread or the clock (offline use: deterministic
@@ -389,8 +185,9 @@ class VehicleSim:
             self._handle(msg)
 
     @property
-    def t_boot(self) -> float:
-        return self._tb
+    def clock_at_boot(self) -> float:
+        """The time of the vehicle's clock when it booted (t_boot 0)."""
+        return self._clock_t0
 
     @property
     def lag_s(self) -> float:
@@ -405,330 +202,16 @@ class VehicleSim:
                      signing_rejected=self.counters["rx_bad_signature"])
         return c
 
-    # -- vehicle state ---------------------------------------------------------------------------------------
-    def _reset_vehicle(self):
-        p = self.params
-        self._tb = 0.0                   # time since boot (physics time)
-        self._clock_t0 = self.clock.now()
-        self._t_clock = self._clock_t0
-        self._wall_t0 = time.monotonic()
-        self._step_count = 0
-        self._e = self._n = self._u = 0.0
-        self._ve = self._vn = self._vu = 0.0
-        self._ae = self._an = 0.0
-        self._yaw = self.home[3]
-        self._yaw_target = None
-        self._yaw_rate_now = 0.0
-        self._roll = self._pitch = 0.0
-        self._armed = False
-        self._arm_t = None
-        self._mode = STABILIZE
-        self._landed = True
-        self._target = None              # (e, n, u) position target in the active mode
-        self._face_target = False
-        self._nav_speed = p.wpnav_speed
-        self._speed_up, self._speed_dn = p.speed_up, p.speed_dn
-        self._rtl_phase = None
-        self._rtl_alt_now = p.rtl_alt
-        self._rtl_loiter_end = None
-        self._takeoff_alt = None
-        self._used_mah = 0.0
-        self._current_a = 0.5
-        self._ge = self._gn = self._gu = 0.0
-        self._dr_e = self._dr_n = 0.0
-        self._dr_v = (0.0, 0.0)
-        self._drop_until = -1.0
-        self._drop_start_t = 0.0
-        self._fix_reported = None
-        self._ekf_failsafe_done = False
-        iv = 1.0 / p.default_stream_hz if p.default_stream_hz > 0 else None
-        self._streams = {mid: None for mid in STREAMABLE}
-        self._streams[M.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
-        for mid in DEFAULT_STREAMS:
-            self._streams[mid] = iv
-        self._next_due = {}
-
-    def _gps_ok(self) -> bool:
-        return self._tb >= self.params.gps_fix_delay_s and self._tb >= self._drop_until
-
-    def _pos_est(self):
-        """(east, north, up) of the EKF estimate: truth + GPS error (+ dead-reckoning drift)."""
-        return (self._e + self._ge + self._dr_e, self._n + self._gn + self._dr_n, self._u + self._gu)
-
-    def _battery_pct(self) -> float:
-        return max(0.0, 100.0 * (1.0 - self._used_mah / self.params.battery_mah))
-
-    def _voltage(self) -> float:
-        frac = self._battery_pct() / 100.0
-        return self.params.battery_cells * (3.5 + 0.7 * frac) - 0.015 * self._current_a
-
-    def _state_locked(self) -> VehicleState:
-        lat = self.home[0] + self._n / self._m_lat
-        lon = self.home[1] + self._e / self._m_lon
-        return VehicleState(self._t_clock, self._tb, lat, lon, self._u, self.home[2] + self._u, self._e, self._n,
-                            self._vn, self._ve, -self._vu, self._yaw % 360.0, self._roll, self._pitch, self._armed,
-                            MODE_NAMES.get(self._mode, str(self._mode)), self._mode, self._landed,
-                            3 if self._gps_ok() else 1, self._battery_pct(), self._voltage())
-
-    def _stopping_point(self):
-        a = max(self.params.wpnav_accel, 0.1)
-        return (self._e + self._ve * abs(self._ve) / (2 * a), self._n + self._vn * abs(self._vn) / (2 * a),
-                self._u + self._vu * abs(self._vu) / (2 * self.params.accel_z))
-
-    # -- modes -----------------------------------------------------------------------------------------------
-    def _set_mode(self, mode: int) -> tuple[bool, str]:
-        if mode not in KNOWN_MODES:
-            return False, f"Mode change failed: mode {mode} unsupported"
-        name = MODE_NAMES[mode]
-        if mode in GPS_MODES and not self._gps_ok():
-            return False, f"Mode change to {name} failed: requires position"
-        if mode == AUTO:
-            return False, "Mode change to AUTO failed: no mission"
-        if mode == self._mode:
-            return True, ""
-        self._mode = mode
-        self._rtl_phase = None
-        self._takeoff_alt = None if mode not in TAKEOFF_MODES else self._takeoff_alt
-        if not self._landed:
-            self._target = self._stopping_point()
-        else:
-            self._target = None
-        self._yaw_target = None
-        self._face_target = False
-        if mode == GUIDED:
-            self._nav_speed = self.params.wpnav_speed  # ArduCopter resets the guided speed on entry
-        elif mode == RTL:
-            self._nav_speed = self.params.rtl_speed or self.params.wpnav_speed
-            self._rtl_phase = "climb"
-            self._rtl_alt_now = max(self._u, self.params.rtl_alt)
-        if self._armed and self._landed and mode in (LAND, RTL):
-            self._disarm("landed")
-        return True, ""
-
-    def _arm(self) -> tuple[int, str]:
-        if self._armed:
-            return M.MAV_RESULT_ACCEPTED, ""
-        if self._mode not in ARMABLE_MODES:
-            return M.MAV_RESULT_FAILED, "Arm: Mode not armable"
-        if not self._gps_ok():
-            return M.MAV_RESULT_FAILED, "PreArm: Need 3D Fix"
-        if self._battery_pct() < 10.0:
-            return M.MAV_RESULT_FAILED, "PreArm: Battery 1 below minimum arming capacity"
-        self._armed = True
-        self._arm_t = self._tb
-        self._landed = True
-        return M.MAV_RESULT_ACCEPTED, ""
-
-    def _disarm(self, why: str = ""):
-        self._armed = False
-        self._arm_t = None
-        self._takeoff_alt = None
-        if why:
-            self._statustext(M.MAV_SEVERITY_INFO, f"Disarming motors ({why})" if why else "Disarming motors")
-
-    def _takeoff(self, alt: float) -> tuple[int, str]:
-        if self._mode not in TAKEOFF_MODES:
-            return M.MAV_RESULT_FAILED, f"Takeoff: not supported in {MODE_NAMES.get(self._mode, self._mode)}"
-        if not self._armed:
-            return M.MAV_RESULT_FAILED, "Takeoff: vehicle not armed"
-        if not self._landed:
-            return M.MAV_RESULT_FAILED, "Takeoff: already flying"
-        if not (math.isfinite(alt) and alt > max(self._u, 0.0) + 0.1):
-            return M.MAV_RESULT_FAILED, "Takeoff: altitude below current"
-        self._landed = False
-        self._takeoff_alt = alt
-        self._target = (self._e, self._n, alt)
-        self._yaw_target = None
-        self._face_target = False
-        return M.MAV_RESULT_ACCEPTED, ""
-
-    # -- physics ---------------------------------------------------------------------------------------------
-    def _fly_to(self, tgt, vmax_h: float, dt: float, descend_to_ground: bool = False):
-        p = self.params
-        a = p.wpnav_accel
-        de, dn = tgt[0] - self._e, tgt[1] - self._n
-        d = math.hypot(de, dn)
-        vmag = min(vmax_h, math.sqrt(2.0 * a * d), 2.0 * d)
-        if d > 1e-9:
-            vde, vdn = vmag * de / d, vmag * dn / d
-        else:
-            vde = vdn = 0.0
-        self._accel_h(vde, vdn, a, dt)
-        if descend_to_ground:
-            vdu = -(self._speed_dn if self._u > p.land_alt_low else p.land_speed)
-        else:
-            dz = tgt[2] - self._u
-            vz = min(math.sqrt(2.0 * p.accel_z * abs(dz)), 2.0 * abs(dz))
-            vdu = min(vz, self._speed_up) if dz > 0 else -min(vz, self._speed_dn)
-        self._accel_v(vdu, p.accel_z, dt)
-        return d
-
-    def _accel_h(self, vde, vdn, a, dt):
-        dve, dvn = vde - self._ve, vdn - self._vn
-        dv = math.hypot(dve, dvn)
-        lim = a * dt
-        if dv > lim:
-            dve, dvn = dve * lim / dv, dvn * lim / dv
-        self._ae, self._an = dve / dt, dvn / dt
-        self._ve += dve
-        self._vn += dvn
-
-    def _accel_v(self, vdu, a, dt):
-        dvu = vdu - self._vu
-        lim = a * dt
-        if dvu > lim:
-            dvu = lim
-        elif dvu < -lim:
-            dvu = -lim
-        self._vu += dvu
-
-    def _yaw_step(self, dt):
-        want = self._yaw_target
-        if want is None and self._face_target and self._target is not None:
-            de, dn = self._target[0] - self._e, self._target[1] - self._n
-            if math.hypot(de, dn) > 2.0:
-                want = math.degrees(math.atan2(de, dn))
-        if want is None:
-            self._yaw_rate_now = 0.0
-            return
-        err = _wrap180(want - self._yaw)
-        lim = self.params.yaw_rate * dt
-        step = max(-lim, min(lim, err))
-        self._yaw = (self._yaw + step) % 360.0
-        self._yaw_rate_now = step / dt
-
-    def _step(self, dt: float):
-        p = self.params
-        self._tb += dt
-        self._step_count += 1
-        flying = self._armed and not self._landed
-        if flying:
-            mode = self._mode
-            if mode == LAND:
-                if self._target is None:
-                    self._target = self._stopping_point()
-                self._fly_to(self._target, self._nav_speed, dt, descend_to_ground=True)
-            elif mode == RTL:
-                self._rtl_step(dt)
-            else:  # GUIDED, take-off, and the holding modes
-                if self._target is None:
-                    self._target = self._stopping_point()
-                vmax = self._nav_speed if mode == GUIDED else p.wpnav_speed
-                self._fly_to(self._target, vmax, dt)
-                if self._takeoff_alt is not None and self._u >= self._takeoff_alt - 0.1:
-                    self._takeoff_alt = None
-            self._yaw_step(dt)
-        elif not self._armed and not self._landed:  # forced disarm in the air: it falls
-            self._ae = self._an = 0.0
-            self._vu -= G * dt
-            self._ve *= 0.99
-            self._vn *= 0.99
-        else:
-            self._ae = self._an = 0.0
-            self._ve = self._vn = self._vu = 0.0
-            self._yaw_rate_now = 0.0
-        self._e += self._ve * dt
-        self._n += self._vn * dt
-        self._u += self._vu * dt
-        if self._u <= 0.0 and not self._landed and self._vu <= 0.0 and self._takeoff_alt is None:
-            self._touchdown()
-        elif self._u < 0.0:
-            self._u = 0.0
-        # attitude from the acceleration and the drag to overcome (first-order lag of 0.2 s)
-        yr = math.radians(self._yaw)
-        fe, fn = self._ae + p.drag_per_s * self._ve, self._an + p.drag_per_s * self._vn
-        fwd = fe * math.sin(yr) + fn * math.cos(yr)
-        right = fe * math.cos(yr) - fn * math.sin(yr)
-        k = min(1.0, dt / 0.2)
-        self._pitch += k * (-math.degrees(math.atan2(fwd, G)) - self._pitch)
-        self._roll += k * (math.degrees(math.atan2(right, G)) - self._roll)
-        if not (self._armed and not self._landed):
-            self._pitch *= (1 - k)
-            self._roll *= (1 - k)
-        # battery
-        if self._armed and not self._landed:
-            v2 = self._ve ** 2 + self._vn ** 2
-            self._current_a = p.hover_current_a * (1.0 + 0.01 * v2) + 1.5 * max(self._vu, 0.0)
-        elif self._armed:
-            self._current_a = 2.0
-        else:
-            self._current_a = 0.5
-        self._used_mah += self._current_a * dt / 3.6
-        # auto-disarm on the ground
-        if self._armed and self._landed and self._arm_t is not None and p.disarm_delay > 0:
-            if self._tb - self._arm_t >= p.disarm_delay:
-                self._disarm("auto disarm")
-        # GPS / EKF errors
-        a = math.exp(-dt / max(p.gps_noise_tau_s, 1e-3))
-        s = math.sqrt(1 - a * a)
-        g = self._rng.gauss
-        self._ge = a * self._ge + s * p.gps_noise_m * g(0, 1)
-        self._gn = a * self._gn + s * p.gps_noise_m * g(0, 1)
-        self._gu = a * self._gu + s * p.alt_noise_m * g(0, 1)
-        gps = self._gps_ok()
-        if self._tb < self._drop_until:
-            self._dr_e += self._dr_v[0] * dt
-            self._dr_n += self._dr_v[1] * dt
-            if (p.ekf_failsafe_s is not None and not self._ekf_failsafe_done and flying
-                    and self._mode in GPS_MODES and self._mode != LAND
-                    and self._tb - self._drop_start() >= p.ekf_failsafe_s):
-                self._ekf_failsafe_done = True
-                self._set_mode_forced(LAND)
-                self._statustext(M.MAV_SEVERITY_CRITICAL, "EKF Failsafe: changed to LAND Mode")
-        else:
-            kd = min(1.0, dt / 2.0)
-            self._dr_e -= kd * self._dr_e
-            self._dr_n -= kd * self._dr_n
-            self._ekf_failsafe_done = False
-        if gps != self._fix_reported:
-            if self._fix_reported is not None:
-                self._statustext(M.MAV_SEVERITY_WARNING if not gps else M.MAV_SEVERITY_INFO,
-                                 "GPS 1: lost fix" if not gps else "GPS 1: 3D fix")
-            self._fix_reported = gps
-        self._t_clock = self._clock_t0 + self._tb
-        self._history.append((self._t_clock, self._e, self._n, self._u, self._vn, self._ve, -self._vu,
-                              self._yaw % 360.0, self._roll, self._pitch,
-                              (self._armed, MODE_NAMES.get(self._mode, str(self._mode)), self._mode, self._landed,
-                               3 if gps else 1, self._battery_pct(), self._voltage())))
-
-    def _drop_start(self) -> float:
-        return self._drop_start_t
-
-    def _set_mode_forced(self, mode):
-        self._mode = mode
-        self._rtl_phase = None
-        self._target = self._stopping_point()
-
-    def _rtl_step(self, dt):
-        p = self.params
-        ph = self._rtl_phase
-        if ph == "climb":
-            self._fly_to((self._e, self._n, self._rtl_alt_now), 0.0, dt)
-            self._yaw_target = None
-            if self._u >= self._rtl_alt_now - 0.5:
-                self._rtl_phase = "return"
-        elif ph == "return":
-            d = self._fly_to((0.0, 0.0, self._rtl_alt_now), self._nav_speed, dt)
-            if d < 1.0 and math.hypot(self._ve, self._vn) < 0.3:
-                self._rtl_phase = "loiter"
-                self._rtl_loiter_end = self._tb + p.rtl_loit_time
-        elif ph == "loiter":
-            self._fly_to((0.0, 0.0, self._rtl_alt_now), self._nav_speed, dt)
-            if self._tb >= self._rtl_loiter_end:
-                self._rtl_phase = "land"
-        else:
-            self._fly_to((0.0, 0.0, 0.0), self._nav_speed, dt, descend_to_ground=True)
-
-    def _touchdown(self):
-        self._u = 0.0
-        self._ve = self._vn = self._vu = 0.0
-        self._landed = True
-        self._target = None
-        self._rtl_phase = None
-        if self._armed:
-            self._arm_t = self._tb  # the auto-disarm timer restarts on the ground
-            if self._mode in (LAND, RTL):
-                self._disarm("landed")
+    def position_target(self):
+        """(lat_e7, lon_e7, alt above home) of the target ArduCopter reports in POSITION_TARGET_GLOBAL_INT:
+        the GUIDED target taken, RTL's return point; None otherwise."""
+        if not self._armed or self._landed:
+            return None
+        if self._mode == GUIDED and self._guided_target is not None:
+            return self._guided_target
+        if self._mode == RTL and self._rtl_phase in ("climb", "return", "loiter"):
+            return (int(round(self.home[0] * 1e7)), int(round(self.home[1] * 1e7)), float(self._rtl_alt_now))
+        return None
 
     # -- the thread ------------------------------------------------------------------------------------------
     def _run(self):
@@ -810,6 +293,8 @@ class VehicleSim:
                 pass
 
     # -- sending ---------------------------------------------------------------------------------------------
+
+    # -- sending ---------------------------------------------------------------------------------------------
     def _send(self, msg):
         if self._paused:
             return
@@ -839,15 +324,41 @@ class VehicleSim:
                 self.counters["callback_errors"] += 1
 
     def _statustext(self, severity, text):
-        self.events.append((self._tb, int(severity), text))
+        super()._statustext(severity, text)
         self._send(self._mav.statustext_encode(severity, text[:50].encode("ascii", "replace"), 0, 0))
 
+    def _announce(self, what: str):
+        if what == "home":  # ArduCopter resets home where it arms
+            s = self._state_locked()
+            self.home_reported = (s.lat, s.lon, s.alt_amsl_m)
+        self._send_message(msgs.ID["GPS_GLOBAL_ORIGIN"])
+        self._send_message(msgs.ID["HOME_POSITION"])
+
     def _ack(self, command, result, src, text=""):
-        if text:
-            self._statustext(M.MAV_SEVERITY_CRITICAL if result != M.MAV_RESULT_ACCEPTED else M.MAV_SEVERITY_INFO,
-                             text)
         self.counters[f"ack_{result}"] += 1
         self._send(self._mav.command_ack_encode(command, result, 0, 0, src[0], src[1]))
+        for t in ([text] if isinstance(text, str) else text):
+            if t:
+                self._statustext(M.MAV_SEVERITY_CRITICAL if result != M.MAV_RESULT_ACCEPTED else M.MAV_SEVERITY_INFO,
+                                 t)
+
+    def _recompute_streams(self):
+        """The interval of every stream: HEARTBEAT 1 Hz, the default streams, REQUEST_DATA_STREAM's groups,
+        then SET_MESSAGE_INTERVAL's per-message overrides (as ArduPilot ranks them)."""
+        eff = {mid: None for mid in STREAMABLE}
+        eff[msgs.ID["HEARTBEAT"]] = 1.0
+        hz = self.params.default_stream_hz
+        if hz > 0:
+            for mid in DEFAULT_STREAMS:
+                eff[mid] = 1.0 / hz
+        for gid, hz in self._group_hz.items():
+            for mid in STREAM_GROUPS.get(gid, ()):
+                eff[mid] = max(1.0 / hz, self.dt) if hz > 0 else None
+        eff.update(self._interval)
+        for mid, iv in eff.items():
+            if iv != self._streams.get(mid):
+                self._next_due.pop(mid, None)
+        self._streams = eff
 
     def _emit_streams(self):
         tb = self._tb
@@ -863,90 +374,12 @@ class VehicleSim:
                 nd = (due if due is not None else tb) + iv
                 self._next_due[mid] = nd if nd > tb else tb + iv
 
-    def _send_message(self, mid: int):
-        mav = self._mav
-        tb_ms = int(round(self._tb * 1000)) & 0xFFFFFFFF
-        lat0, lon0, alt0, _ = self.home
-        gps = self._gps_ok()
-        origin = self._tb >= self.params.gps_fix_delay_s
-        if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
-            base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-            if self._mode in GPS_MODES:
-                base |= M.MAV_MODE_FLAG_GUIDED_ENABLED
-            if self._armed:
-                base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-            status = M.MAV_STATE_ACTIVE if self._armed else M.MAV_STATE_STANDBY
-            msg = mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self._mode, status)
-        elif mid == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            e, n, u = self._pos_est()
-            if origin:
-                lat, lon = int(round((lat0 + n / self._m_lat) * 1e7)), int(round((lon0 + e / self._m_lon) * 1e7))
-            else:
-                lat = lon = 0
-            msg = mav.global_position_int_encode(
-                tb_ms, lat, lon, int(round((alt0 + u) * 1000)), int(round(u * 1000)),
-                int(round(self._vn * 100)), int(round(self._ve * 100)), int(round(-self._vu * 100)),
-                int(round(self._yaw * 100)) % 36000)
-        elif mid == M.MAVLINK_MSG_ID_ATTITUDE:
-            yaw = math.radians(_wrap180(self._yaw))
-            msg = mav.attitude_encode(tb_ms, math.radians(self._roll), math.radians(self._pitch), yaw, 0.0, 0.0,
-                                      math.radians(self._yaw_rate_now))
-        elif mid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
-            if gps:
-                j = self.params.gps_jitter_m
-                e = self._e + self._ge + self._rng.gauss(0, j)
-                n = self._n + self._gn + self._rng.gauss(0, j)
-                lat, lon = int(round((lat0 + n / self._m_lat) * 1e7)), int(round((lon0 + e / self._m_lon) * 1e7))
-                gs = math.hypot(self._ve, self._vn)
-                cog = int(round(math.degrees(math.atan2(self._ve, self._vn)) * 100)) % 36000 if gs > 0.2 else 0
-                msg = mav.gps_raw_int_encode(int((self._unix_epoch + self._tb) * 1e6), M.GPS_FIX_TYPE_3D_FIX, lat,
-                                             lon, int(round((alt0 + self._u + self._gu) * 1000)), 70, 120,
-                                             int(round(gs * 100)), cog, self.params.satellites)
-            else:
-                msg = mav.gps_raw_int_encode(int(self._tb * 1e6), M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 9999, 9999, 0, 0,
-                                             0)
-        elif mid == M.MAVLINK_MSG_ID_SYS_STATUS:
-            sensors = (M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
-                       M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE |
-                       M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_BATTERY)
-            health = sensors if gps else sensors & ~M.MAV_SYS_STATUS_SENSOR_GPS
-            msg = mav.sys_status_encode(sensors, sensors, health, 200, int(self._voltage() * 1000),
-                                        int(self._current_a * 100), int(round(self._battery_pct())), 0, 0, 0, 0,
-                                        0, 0)
-        elif mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
-            unix = int((self._unix_epoch + self._tb) * 1e6) if origin else 0
-            msg = mav.system_time_encode(unix, tb_ms)
-        elif mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            e, n, u = self._pos_est()
-            msg = mav.local_position_ned_encode(tb_ms, n, e, -u, self._vn, self._ve, -self._vu)
-        elif mid == M.MAVLINK_MSG_ID_VFR_HUD:
-            gs = math.hypot(self._ve, self._vn)
-            thr = int(min(100, self._current_a / self.params.hover_current_a * 45)) if self._armed else 0
-            msg = mav.vfr_hud_encode(gs, gs, int(self._yaw) % 360, thr, alt0 + self._u, self._vu)
-        elif mid == M.MAVLINK_MSG_ID_HOME_POSITION:
-            msg = mav.home_position_encode(int(round(lat0 * 1e7)), int(round(lon0 * 1e7)), int(round(alt0 * 1000)),
-                                           0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-                                           int((self._unix_epoch + self._tb) * 1e6))
-        elif mid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            if self._landed:
-                ls = M.MAV_LANDED_STATE_ON_GROUND
-            elif self._takeoff_alt is not None:
-                ls = M.MAV_LANDED_STATE_TAKEOFF
-            elif self._mode == LAND or self._rtl_phase == "land":
-                ls = M.MAV_LANDED_STATE_LANDING
-            else:
-                ls = M.MAV_LANDED_STATE_IN_AIR
-            msg = mav.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, ls)
-        elif mid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            caps = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT |
-                    M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT |
-                    M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT |
-                    M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
-            ver = (4 << 24) | (5 << 16) | (7 << 8) | 255
-            msg = mav.autopilot_version_encode(caps, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0, [0] * 18)
-        else:
-            return
+    def _send_message(self, mid: int) -> bool:
+        msg = msgs.build(self, mid)
+        if msg is None:
+            return False
         self._send(msg)
+        return True
 
     # -- input -----------------------------------------------------------------------------------------------
     def _for_us(self, m) -> bool:
@@ -972,58 +405,145 @@ class VehicleSim:
         self.counters[f"rx_{typ}"] += 1
         src = (m.get_srcSystem(), m.get_srcComponent())
         if typ == "HEARTBEAT":
+            if src[0] != self.sysid:
+                self.gcs_heartbeat(src[0])
             return
         if not self._for_us(m):
             self.counters["rx_not_for_us"] += 1
             return
-        if typ == "COMMAND_LONG":
-            self._command(m.command, [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7], src)
-        elif typ == "COMMAND_INT":
-            self._command(m.command, [m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z], src)
-        elif typ == "SET_POSITION_TARGET_GLOBAL_INT":
-            self._position_target(m)
-        elif typ == "SET_MODE":
-            if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                ok, text = self._set_mode(int(m.custom_mode))
-                self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED, src, text)
-            else:
-                self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_UNSUPPORTED, src)
-        elif typ == "REQUEST_DATA_STREAM":
-            groups = list(DATA_STREAMS) if m.req_stream_id == 0 else [m.req_stream_id]
-            for gid in groups:
-                for mid in DATA_STREAMS.get(gid, ()):
-                    on = m.start_stop and m.req_message_rate > 0
-                    self._streams[mid] = max(1.0 / m.req_message_rate, self.dt) if on else None
-                    self._next_due.pop(mid, None)
-        elif typ == "PARAM_REQUEST_LIST":
-            names = list(PARAMS)
-            for i, name in enumerate(names):
-                self._send_param(name, i, len(names))
-        elif typ == "PARAM_REQUEST_READ":
-            names = list(PARAMS)
-            pid = m.param_id.decode() if isinstance(m.param_id, bytes) else str(m.param_id)
-            if 0 <= m.param_index < len(names):
-                pid = names[m.param_index]
-            if pid in PARAMS:
-                self._send_param(pid, names.index(pid), len(names))
-        elif typ == "PARAM_SET":
-            pid = m.param_id.decode() if isinstance(m.param_id, bytes) else str(m.param_id)
-            if pid in PARAMS:
-                attr, scale, writable = PARAMS[pid]
-                if writable and math.isfinite(m.param_value) and m.param_value >= 0:
-                    setattr(self.params, attr, float(m.param_value) * scale)
-                names = list(PARAMS)
-                self._send_param(pid, names.index(pid), len(names))
-        elif typ == "MISSION_REQUEST_LIST":
-            self._send(self._mav.mission_count_encode(src[0], src[1], 0, getattr(m, "mission_type", 0)))
-        else:
+        handler = self._HANDLERS.get(typ)
+        if handler is None:
             self.counters["rx_ignored"] += 1
+            return
+        handler(self, m, src)
 
-    def _send_param(self, name, index, count):
-        attr, scale, _ = PARAMS[name]
-        val = float(self.sysid) if attr is None else getattr(self.params, attr) / scale
-        self._send(self._mav.param_value_encode(name.encode(), val, M.MAV_PARAM_TYPE_REAL32, count, index))
+    def _on_command_long(self, m, src):
+        self._command(m.command, [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7], src)
 
+    def _on_command_int(self, m, src):
+        self._command(m.command, [m.param1, m.param2, m.param3, m.param4, m.x, m.y, m.z], src)
+
+    def _on_set_mode(self, m, src):
+        if m.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            ok, text = self._set_mode(int(m.custom_mode))
+            self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_FAILED, src, text)
+        else:
+            self._ack(M.MAVLINK_MSG_ID_SET_MODE, M.MAV_RESULT_UNSUPPORTED, src)
+
+    def _on_request_data_stream(self, m, src):
+        groups = list(STREAM_GROUPS) if m.req_stream_id == M.MAV_DATA_STREAM_ALL else [m.req_stream_id]
+        for gid in groups:
+            if gid in STREAM_GROUPS:
+                self._group_hz[gid] = float(m.req_message_rate) if m.start_stop else 0.0
+        self._recompute_streams()
+
+    def _param_names(self):
+        return list(PARAMS)
+
+    def _send_param(self, name, mav_type=None):
+        names = self._param_names()
+        self._send(self._mav.param_value_encode(name.encode(), self.param_get(name),
+                                                mav_type or PARAMS[name].mav_type, len(names), names.index(name)))
+
+    def _on_param_request_list(self, m, src):
+        for name in self._param_names():
+            self._send_param(name)
+
+    @staticmethod
+    def _param_id(m) -> str:
+        pid = m.param_id.decode(errors="replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+        return pid.rstrip("\x00")
+
+    def _on_param_request_read(self, m, src):
+        names = self._param_names()
+        pid = names[m.param_index] if 0 <= m.param_index < len(names) else self._param_id(m)
+        if pid in PARAMS:
+            self._send_param(pid)
+        else:
+            self.counters["param_unknown"] += 1
+
+    def _on_param_set(self, m, src):
+        pid = self._param_id(m)
+        if pid not in PARAMS:
+            self.counters["param_unknown"] += 1  # ArduPilot sends nothing for a name it does not have
+            return
+        ok = self.param_set(pid, float(m.param_value))
+        # AP_Param::save_sync: a value equal to the default is not stored and is echoed as REAL32
+        quirk = ok and param_default(pid) is not None and float(m.param_value) == param_default(pid)
+        self._send_param(pid, M.MAV_PARAM_TYPE_REAL32 if quirk else None)
+        if pid in ("FS_GCS_ENABLE",) and not self.params.fs_gcs_enable and self._gcs_failsafe:
+            self._gcs_failsafe = False
+
+    # -- the mission protocol (fence only; ArduCopter's missions are not emulated) ---------------------------
+    def _on_mission_count(self, m, src):
+        mt = getattr(m, "mission_type", 0)
+        if mt != FENCE:
+            self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_UNSUPPORTED, mt))
+            return
+        if m.count == 0:
+            self.set_fence([])
+            self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_ACCEPTED, FENCE))
+            return
+        if m.count > 200:
+            self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_NO_SPACE, FENCE))
+            return
+        self._upload = {"count": int(m.count), "items": [], "src": src}
+        self._send(self._mav.mission_request_encode(src[0], src[1], 0, FENCE))
+
+    def _on_mission_item_int(self, m, src, scale=1):
+        up = self._upload
+        if up is None or getattr(m, "mission_type", 0) != FENCE:
+            self.counters["mission_item_unexpected"] += 1
+            return
+        want = len(up["items"])
+        if m.seq != want:
+            self._send(self._mav.mission_request_encode(src[0], src[1], want, FENCE))
+            return
+        up["items"].append({"seq": int(m.seq), "frame": int(m.frame), "command": int(m.command),
+                            "param1": float(m.param1), "param2": float(m.param2), "param3": float(m.param3),
+                            "param4": float(m.param4), "x": int(round(m.x * scale)), "y": int(round(m.y * scale)),
+                            "z": float(m.z)})
+        if len(up["items"]) < up["count"]:
+            self._send(self._mav.mission_request_encode(src[0], src[1], want + 1, FENCE))
+            return
+        self._upload = None
+        err = self.set_fence(up["items"])
+        if err:
+            self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_ERROR, FENCE))
+            self._statustext(M.MAV_SEVERITY_WARNING, f"Fence: {err}")
+            return
+        self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_ACCEPTED, FENCE))
+        self._statustext(M.MAV_SEVERITY_DEBUG, "Fence Indexed OK")
+        self._send_param("FENCE_TOTAL")
+
+    def _on_mission_item(self, m, src):  # the float variant: degrees
+        self._on_mission_item_int(m, src, scale=1e7)
+
+    def _on_mission_request_list(self, m, src):
+        mt = getattr(m, "mission_type", 0)
+        n = len(self.fence_items) if mt == FENCE else 0
+        self._send(self._mav.mission_count_encode(src[0], src[1], n, mt))
+
+    def _on_mission_request_int(self, m, src):
+        mt = getattr(m, "mission_type", 0)
+        if mt != FENCE or not 0 <= m.seq < len(self.fence_items):
+            self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_INVALID_SEQUENCE, mt))
+            return
+        it = self.fence_items[m.seq]
+        self._send(self._mav.mission_item_int_encode(src[0], src[1], m.seq, it["frame"], it["command"], 0, 0,
+                                                     it["param1"], it["param2"], it["param3"], it["param4"],
+                                                     it["x"], it["y"], it["z"], FENCE))
+
+    def _on_mission_clear_all(self, m, src):
+        mt = getattr(m, "mission_type", 0)
+        if mt in (FENCE, M.MAV_MISSION_TYPE_ALL):
+            self.set_fence([])
+        self._send(self._mav.mission_ack_encode(src[0], src[1], M.MAV_MISSION_ACCEPTED, mt))
+
+    def _on_mission_ack(self, m, src):
+        self.counters["mission_acks"] += 1
+
+    # -- commands --------------------------------------------------------------------------------------------
     def _command(self, cmd, p, src):
         cmd = int(cmd)
         self.counters["rx_commands"] += 1
@@ -1041,48 +561,42 @@ class VehicleSim:
                 self._ack(cmd, R.MAV_RESULT_UNSUPPORTED, src)
         elif cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] >= 0.5:
-                res, text = self._arm()
-                self._ack(cmd, res, src, text)
+                res, texts = self._arm()
+                self._ack(cmd, res, src, texts)
+            elif not self._armed:
+                self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
+            elif not self._landed and int(p[1]) != FORCE_DISARM:
+                self._ack(cmd, R.MAV_RESULT_FAILED, src, "Disarm: vehicle is flying")
             else:
-                if not self._armed:
-                    self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
-                elif not self._landed and int(p[1]) != FORCE_DISARM:
-                    self._ack(cmd, R.MAV_RESULT_FAILED, src, "Disarm: vehicle is flying")
-                else:
-                    self._disarm("commanded")
-                    self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
+                self._disarm()
+                self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
         elif cmd == R.MAV_CMD_NAV_TAKEOFF:
             res, text = self._takeoff(float(p[6]))
             self._ack(cmd, res, src, text)
         elif cmd == R.MAV_CMD_DO_CHANGE_SPEED:
             kind, v = int(p[0]), float(p[1])
-            if not (math.isfinite(v) and v > 0):
+            if not (math.isfinite(v) and v > 0) or kind not in (0, 1, 2, 3):
                 self._ack(cmd, R.MAV_RESULT_FAILED, src)
-            elif kind in (0, 1):
+                return
+            if kind in (0, 1):
                 self._nav_speed = v
-                self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
             elif kind == 2:
                 self._speed_up = v
-                self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
-            elif kind == 3:
-                self._speed_dn = v
-                self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
             else:
-                self._ack(cmd, R.MAV_RESULT_FAILED, src)
+                self._speed_dn = v
+            self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
         elif cmd == R.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, iv = int(p[0]), float(p[1])
             if mid not in STREAMABLE or not math.isfinite(iv):
                 self._ack(cmd, R.MAV_RESULT_DENIED, src)
                 return
             if iv < 0:
-                self._streams[mid] = None
+                self._interval[mid] = None
             elif iv == 0:
-                self._streams[mid] = (1.0 if mid == M.MAVLINK_MSG_ID_HEARTBEAT else
-                                      (1.0 / self.params.default_stream_hz if mid in DEFAULT_STREAMS and
-                                       self.params.default_stream_hz > 0 else None))
+                self._interval.pop(mid, None)  # back to the default (the stream group's rate)
             else:
-                self._streams[mid] = max(iv / 1e6, self.dt)
-            self._next_due.pop(mid, None)
+                self._interval[mid] = max(iv / 1e6, self.dt)
+            self._recompute_streams()
             self.counters["stream_requests"] += 1
             self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
         elif cmd == R.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -1092,17 +606,26 @@ class VehicleSim:
             self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
         elif cmd == R.MAV_CMD_REQUEST_MESSAGE:
             mid = int(p[0])
-            if mid in ONE_SHOT:
+            if mid not in ONE_SHOT:
+                self._ack(cmd, R.MAV_RESULT_DENIED, src)
+            elif msgs.build(self, mid) is None:
+                self._ack(cmd, R.MAV_RESULT_FAILED, src)
+            else:
                 self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
                 self._send_message(mid)
-            else:
-                self._ack(cmd, R.MAV_RESULT_DENIED, src)
         elif cmd == R.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
-            self._send_message(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            self._send_message(msgs.ID["AUTOPILOT_VERSION"])
         elif cmd == R.MAV_CMD_GET_HOME_POSITION:
+            ok = self._origin_set()
+            self._ack(cmd, R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_FAILED, src)
+            self._send_message(msgs.ID["HOME_POSITION"])
+        elif cmd == R.MAV_CMD_DO_FENCE_ENABLE:
+            if int(p[0]) not in (0, 1):
+                self._ack(cmd, R.MAV_RESULT_FAILED, src)
+                return
+            self.params.fence_enable = int(p[0])
             self._ack(cmd, R.MAV_RESULT_ACCEPTED, src)
-            self._send_message(M.MAVLINK_MSG_ID_HOME_POSITION)
         elif cmd == R.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             ok, text = self._set_mode(RTL)
             self._ack(cmd, R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_FAILED, src, text)
@@ -1112,7 +635,7 @@ class VehicleSim:
         else:
             self._ack(cmd, R.MAV_RESULT_UNSUPPORTED, src)
 
-    def _position_target(self, m):
+    def _on_position_target(self, m, src):
         self.counters["targets_received"] += 1
         lat, lon, alt = m.lat_int / 1e7, m.lon_int / 1e7, float(m.alt)
         rec = {"t_boot": self._tb, "lat": lat, "lon": lon, "alt_m": alt, "frame": int(m.coordinate_frame),
@@ -1133,14 +656,17 @@ class VehicleSim:
                                         M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT,
                                         M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT):
             rec["reason"] = f"frame {m.coordinate_frame} unsupported"
+        if not rec["reason"]:
+            if m.coordinate_frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
+                alt -= self.home[2]
+            e, n = self._en(lat, lon)
+            if not self._guided_target_ok(e, n, alt):
+                rec["reason"] = "outside the fence (refused silently, as ArduCopter does)"
         if rec["reason"]:
             self.counters["targets_ignored"] += 1
             return
-        if m.coordinate_frame in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT):
-            alt -= self.home[2]
-        e = (lon - self.home[1]) * self._m_lon
-        n = (lat - self.home[0]) * self._m_lat
         self._target = (e, n, alt)
+        self._guided_target = (int(m.lat_int), int(m.lon_int), alt)
         self._takeoff_alt = None
         if not (m.type_mask & 1024) and math.isfinite(m.yaw):
             self._yaw_target = math.degrees(m.yaw) % 360.0
@@ -1150,3 +676,12 @@ class VehicleSim:
             self._face_target = True
         rec["accepted"] = True
         self.counters["targets_accepted"] += 1
+
+    _HANDLERS = {"COMMAND_LONG": _on_command_long, "COMMAND_INT": _on_command_int, "SET_MODE": _on_set_mode,
+                 "SET_POSITION_TARGET_GLOBAL_INT": _on_position_target,
+                 "REQUEST_DATA_STREAM": _on_request_data_stream, "PARAM_REQUEST_LIST": _on_param_request_list,
+                 "PARAM_REQUEST_READ": _on_param_request_read, "PARAM_SET": _on_param_set,
+                 "MISSION_COUNT": _on_mission_count, "MISSION_ITEM_INT": _on_mission_item_int,
+                 "MISSION_ITEM": _on_mission_item, "MISSION_REQUEST_LIST": _on_mission_request_list,
+                 "MISSION_REQUEST_INT": _on_mission_request_int, "MISSION_REQUEST": _on_mission_request_int,
+                 "MISSION_CLEAR_ALL": _on_mission_clear_all, "MISSION_ACK": _on_mission_ack}
