@@ -19,9 +19,9 @@ parameters:
   default: '191'
   category: Link
 - id: target_system
-  label: Autopilot System ID
+  label: Autopilot System ID (0 = any)
   dtype: int
-  default: '1'
+  default: '0'
   category: Link
 - id: target_component
   label: Autopilot Component ID
@@ -94,6 +94,18 @@ parameters:
   dtype: float
   default: '5.0'
   category: Geofence
+- id: vehicle_safety
+  label: Autopilot Fence/Failsafe
+  dtype: enum
+  default: '"off"'
+  options: ['"off"', '"try"', '"require"']
+  option_labels: [Leave alone, Set up if supported, Require]
+  category: Geofence
+- id: gcs_failsafe_s
+  label: GCS Failsafe Timeout (s)
+  dtype: float
+  default: '5.0'
+  category: Geofence
 - id: heartbeat_timeout_s
   label: Link Timeout (s)
   dtype: float
@@ -140,7 +152,7 @@ outputs:
 templates:
   imports: import afar_blocks
   make: |-
-    afar_blocks.mavlink_bridge(connection=${connection}, source_system=${source_system}, source_component=${source_component}, target_system=${target_system}, target_component=${target_component}, telemetry_hz=${telemetry_hz}, lat_min=${lat_min}, lat_max=${lat_max}, lon_min=${lon_min}, lon_max=${lon_max}, margin_m=${margin_m}, alt_min_m=${alt_min_m}, alt_max_m=${alt_max_m}, speed_cap_mps=${speed_cap_mps}, on_violation=${on_violation}, hold_mode=${hold_mode}, signing_key=${signing_key}, heartbeat_timeout_s=${heartbeat_timeout_s}, command_timeout_s=${command_timeout_s}, command_tries=${command_tries}, baud=${baud}, log_path=${log_path}, clock=${clock})
+    afar_blocks.mavlink_bridge(connection=${connection}, source_system=${source_system}, source_component=${source_component}, target_system=${target_system}, target_component=${target_component}, telemetry_hz=${telemetry_hz}, lat_min=${lat_min}, lat_max=${lat_max}, lon_min=${lon_min}, lon_max=${lon_max}, margin_m=${margin_m}, alt_min_m=${alt_min_m}, alt_max_m=${alt_max_m}, speed_cap_mps=${speed_cap_mps}, on_violation=${on_violation}, hold_mode=${hold_mode}, signing_key=${signing_key}, heartbeat_timeout_s=${heartbeat_timeout_s}, command_timeout_s=${command_timeout_s}, command_tries=${command_tries}, baud=${baud}, log_path=${log_path}, clock=${clock}, vehicle_safety=${vehicle_safety}, gcs_failsafe_s=${gcs_failsafe_s})
 
 documentation: |-
   MAVLink 2 bridge to an ArduPilot Copter in GUIDED mode (pymavlink, ardupilotmega dialect).
@@ -149,7 +161,13 @@ documentation: |-
 
   In: target (lat, lon, alt_m, heading_deg, speed_mps, reason) -> SET_POSITION_TARGET_GLOBAL_INT (relative altitude, position and yaw) and MAV_CMD_DO_CHANGE_SPEED; command (action guided, arm, disarm, takeoff with alt_m, hold, rtl, land), each waiting for its COMMAND_ACK or the observed state, with retries.
 
-  Out: telemetry (t, lat, lon, alt_m, heading_deg, vn/ve/vd_mps, armed, mode, gps_fix, ...) on every GLOBAL_POSITION_INT; status (event link, command, target, speed, streams, gps, mode, statustext, error).
+  Out: telemetry (t, lat, lon, alt_m, heading_deg, vn/ve/vd_mps, armed, mode, gps_fix, ready, ...) on every GLOBAL_POSITION_INT; status (event link, command, target, ready, arm, safety, fence, gcs, speed, streams, gps, mode, statustext, error).
+
+  Autopilot System ID 0 locks onto whichever autopilot answers on the link; while none does, the link status says what was heard.
+
+  Arming waits until the vehicle is ready as a ground station judges it (GPS 3D fix, EKF_STATUS_REPORT absolute position, SYS_STATUS pre-arm bit), is sent once, and a refusal is retried with a back-off, with ArduPilot's PreArm texts in the status.
+
+  Autopilot Fence/Failsafe (try/require): before take-off the box is uploaded as ArduPilot's inclusion polygon fence (FENCE_TYPE 5, FENCE_ALT_MAX at the altitude limit, FENCE_ACTION RTL, FENCE_ENABLE 1) and the GCS failsafe set (SYSID_MYGCS = our system id, FS_GCS_TIMEOUT, FS_GCS_ENABLE 1 = RTL), everything read back; take-off is refused if anything differs. A target the autopilot does not take (no POSITION_TARGET_GLOBAL_INT echo, no motion) is reported not_taken.
 
   Geofence: no target outside the box less the margin or outside the altitude limits is ever sent; it is clipped onto the allowed region or refused (Outside Geofence), and reported on status.
 

@@ -143,13 +143,15 @@ class RawPeer:
     As an autopilot (``autopilot=True``) it sends a HEARTBEAT (quadrotor, ArduPilot, GUIDED, armed) every
     ``hb_period`` wall seconds from sysid 1/compid 1, and at 20 Hz GLOBAL_POSITION_INT with, at 2 Hz, what
     says "ready to arm" (GPS_RAW_INT 3D fix, EKF_STATUS_REPORT with an absolute position, SYS_STATUS with the
-    pre-arm bit healthy) unless ``ready=False``; answers every COMMAND_LONG with ACCEPTED and keeps every
+    pre-arm bit healthy) unless ``ready=False``; answers every COMMAND_LONG with ACCEPTED (and, given
+    ``param_echo``, every PARAM_SET with the PARAM_VALUE it returns) and keeps every
     message it decodes in ``received`` (in arrival order) with the raw bytes in ``raw``."""
 
     def __init__(self, *, autopilot: bool = True, hb_period: float = 0.2, sysid: int = 1, compid: int = 1,
-                 connect: str | None = None, ready: bool = True):
+                 connect: str | None = None, ready: bool = True, param_echo=None):
         self.mav = new_mavlink(sysid, compid)
         self.ready = ready
+        self.param_echo = param_echo  # (name, value) -> value: answer PARAM_SET with this PARAM_VALUE
         self.parser = new_mavlink(0, 0)
         self.autopilot = autopilot
         self.hb_period = hb_period
@@ -222,6 +224,11 @@ class RawPeer:
                 for m in self.parser.parse_buffer(data) or []:
                     with self._lock:
                         self.received.append(m)
+                    if self.autopilot and self.param_echo is not None and m.get_type() == "PARAM_SET":
+                        name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id
+                        self.send(self.mav.param_value_encode(m.param_id.encode() if isinstance(m.param_id, str)
+                                                              else m.param_id, self.param_echo(name, m.param_value),
+                                                              m.param_type, 1390, 65535))
                     if self.autopilot and m.get_type() == "COMMAND_LONG":
                         self.send(self.mav.command_ack_encode(m.command, M.MAV_RESULT_ACCEPTED, 0, 0,
                                                               m.get_srcSystem(), m.get_srcComponent()))

@@ -20,17 +20,19 @@ _D = AFAR_FIELD.drone_box
 class mavlink_bridge(gr.basic_block):
     """MAVLink autopilot bridge (ArduPilot Copter, GUIDED). See the core class for the behaviour; every target
     passes the geofence (drone box lat/lon limits less ``margin_m``, ``alt_min_m``..``alt_max_m`` above home,
-    speed capped at ``speed_cap_mps``; ``on_violation`` "clip" or "refuse") before it can reach the wire."""
+    speed capped at ``speed_cap_mps``; ``on_violation`` "clip" or "refuse") before it can reach the wire.
+    ``target_system`` 0 locks onto whichever autopilot answers; ``vehicle_safety`` "try"/"require" also sets up
+    and verifies the autopilot's own fence (the box as a polygon) and GCS failsafe before take-off."""
 
     def __init__(self, connection: str = "udpin:127.0.0.1:14550", source_system: int = 255,
-                 source_component: int = 191, target_system: int = 1, target_component: int = 1,
+                 source_component: int = 191, target_system: int = 0, target_component: int = 1,
                  telemetry_hz: float = 10.0, lat_min: float = _D.lat_min, lat_max: float = _D.lat_max,
                  lon_min: float = _D.lon_min, lon_max: float = _D.lon_max, margin_m: float = AFAR_FIELD.margin_m,
                  alt_min_m: float = AFAR_FIELD.alt_min_m, alt_max_m: float = AFAR_FIELD.alt_max_m,
                  speed_cap_mps: float = AFAR_FIELD.speed_cap_mps, on_violation: str = "clip",
                  hold_mode: str = "loiter", signing_key: str = "", heartbeat_timeout_s: float = 3.0,
                  command_timeout_s: float = 1.5, command_tries: int = 3, baud: int = 57600, log_path: str = "",
-                 clock=None):
+                 clock=None, vehicle_safety: str = "off", gcs_failsafe_s: float = 5.0):
         gr.basic_block.__init__(self, name="mavlink_bridge", in_sig=None, out_sig=None)
         fence = Geofence(AFAR_FIELD, mode=on_violation, box=Box(lat_min, lat_max, lon_min, lon_max),
                          margin_m=margin_m, alt_min_m=alt_min_m, alt_max_m=alt_max_m, speed_cap_mps=speed_cap_mps)
@@ -41,7 +43,8 @@ class mavlink_bridge(gr.basic_block):
             target_component=int(target_component), telemetry_hz=float(telemetry_hz),
             heartbeat_timeout_s=float(heartbeat_timeout_s), signing_key=signing_key or None, baud=int(baud),
             hold_mode=hold_mode, command_timeout_s=float(command_timeout_s), command_tries=int(command_tries),
-            on_telemetry=self._pub_telemetry, on_status=self._pub_status, log_path=log_path or None)
+            on_telemetry=self._pub_telemetry, on_status=self._pub_status, log_path=log_path or None,
+            vehicle_safety=vehicle_safety, gcs_failsafe_s=float(gcs_failsafe_s))
         self._p_target, self._p_command = pmt.intern("target"), pmt.intern("command")
         self._p_telemetry, self._p_status = pmt.intern("telemetry"), pmt.intern("status")
         self.message_port_register_in(self._p_target)

@@ -74,3 +74,14 @@ def usrp_source(o, cpu_format: str = "fc32"):
     now = time.time()
     src.set_time_now(uhd.time_spec(now))
     return src, now
+
+
+def add_autopilot_args(p) -> None:
+    """The options of an app that takes an external autopilot (--autopilot): which autopilot on the link, and
+    the autopilot's own fence and GCS failsafe as a second safety layer (the bridge's AutopilotBridge)."""
+    p.add_argument("--target-system", type=int, default=0, metavar="N",
+                   help="the autopilot's MAVLink system id (default 0: whichever autopilot answers on the link)")
+    p.add_argument("--vehicle-safety", choices=("require", "try", "off"), default="require",
+                   help="before take-off, upload the drone box as the autopilot's own fence (RTL on breach) and set "
+                        "its GCS failsafe, read back; 'require' (default) refuses to fly unless verified, 'try' "
+                        "flies on the bridge's geofence alone if the autopilot has no such parameters")

@@ -140,7 +140,7 @@ class MissionChain:
     def __init__(self, tb: gr.top_block, sounder, meas_port: str, *, connection: str, clock, preset: str = "default",
                  config: dict | None = None, recorder=None, zmq: str | None = None, allow_remote: bool = False,
                  events: queue.Queue | None = None, dry_run: bool = False, field=AFAR_FIELD, mission=None,
-                 strategy=None):
+                 strategy=None, target_system: int = 0, vehicle_safety: str = "off"):
         from .. import mavlink_bridge, mission_control, sample_filter, zmq_publisher
         cfg = dict(config or {})
         self.field = field
@@ -154,7 +154,8 @@ class MissionChain:
         if recorder is not None:
             recorder.strategy = self.strategy
         self.filter = sample_filter(filter_preset_for(preset), config=cfg.get("filter") or "")
-        self.bridge = mavlink_bridge(connection, clock=clock)
+        self.bridge = mavlink_bridge(connection, clock=clock, target_system=int(target_system),
+                                     vehicle_safety=vehicle_safety)
         # clock="vehicle": the mission runs on the autopilot's clock, as the bridge does
         self.control = mission_control(self.strategy, clock=self.bridge.core.clock, mission=self.mission)
         self.publisher = zmq_publisher(zmq, topics=PUBLISH_TOPICS, allow_remote=allow_remote) if zmq else None
@@ -233,7 +234,8 @@ class IqMission(gr.top_block):
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),
                  speedup: float = 0.0, resume: dict | None = None, resume_records=None,
                  events: queue.Queue | None = None, field=AFAR_FIELD, chunk: int = TWIN_CHUNK,
-                 connect_timeout_s: float = 30.0, sounder_process: bool = True):
+                 connect_timeout_s: float = 30.0, sounder_process: bool = True, target_system: int = 0,
+                 vehicle_safety: str | None = None):
         gr.top_block.__init__(self, "afar_sim_iq")
         from ..sim.vehicle import VehicleSim
         cfg = dict(config or {})
@@ -242,6 +244,9 @@ class IqMission(gr.top_block):
         self.events = events if events is not None else queue.Queue()
         self.faults = sorted((dict(f) for f in faults), key=lambda f: f["t"])
         self.external = bool(autopilot)
+        self.target_system = int(target_system)
+        # the autopilot's own fence and failsafe: required of an external one, used by the emulator if it can
+        self.vehicle_safety = vehicle_safety or ("require" if self.external else "try")
         self.sounder_process = bool(sounder_process)
         self.sounder = None
         if self.external and any(f["kind"] in ("gps_dropout", "link_down") for f in self.faults):
@@ -313,7 +318,8 @@ class IqMission(gr.top_block):
             mission.restore(resume_records)
         self.chain = MissionChain(self, meas_block, "meas", connection=connection, clock=mission_clock,
                                   preset=preset, config=cfg, recorder=recorder, zmq=zmq, allow_remote=allow_remote,
-                                  events=self.events, field=field, mission=mission, strategy=strategy)
+                                  events=self.events, field=field, mission=mission, strategy=strategy,
+                                  target_system=self.target_system, vehicle_safety=self.vehicle_safety)
         if self.external:
             self.msg_connect(self.chain.bridge, "telemetry", self.twin, "telemetry")
         else:
@@ -345,8 +351,10 @@ class IqMission(gr.top_block):
             time.sleep(0.05)
         else:
             core.stop()
-            raise RuntimeError(f"no telemetry from the autopilot at {core.connection} within {timeout_s:g} s "
-                               "(is it running? SITL serves tcp:127.0.0.1:5760)")
+            want = f"autopilot {core.target_system}" if core.target_system else "an autopilot"
+            raise RuntimeError(f"no telemetry from {want} at {core.connection} within {timeout_s:g} s: "
+                               f"{core.heard_summary()} (is it running? SITL serves tcp:127.0.0.1:5760; "
+                               "--target-system N picks the autopilot by its system id)")
         d = float(distance_m(tel["lat"], tel["lon"], *self.field.launch))
         if d > 1000.0:
             core.stop()

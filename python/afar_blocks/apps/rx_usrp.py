@@ -37,7 +37,7 @@ import time  # noqa: E402
 
 from gnuradio import blocks, gr  # noqa: E402
 
-from .common import add_usrp_args, usrp_source  # noqa: E402
+from .common import add_autopilot_args, add_usrp_args, usrp_source  # noqa: E402
 
 PROG = "afar_rx_usrp"
 
@@ -58,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--autopilot", metavar="CONNECTION", default=None,
                    help="fly the mission: MAVLink to the flight controller (/dev/ttyACM0:921600, udpin:127.0.0.1:14550, "
                         "tcp:HOST:PORT)")
+    add_autopilot_args(m)
     m.add_argument("--dry-run", action="store_true",
                    help="build everything and connect to the autopilot, but send no command and no target")
     m.add_argument("--preset", choices=("default", "paper", "lawnmower"), default="default", help="search strategy")
@@ -136,7 +137,8 @@ class RxUsrp(gr.top_block):
         zmq = None if str(o.zmq).lower() in ("none", "", "off") else o.zmq
         chain = MissionChain(self, block, port, connection=o.autopilot, clock=self.clock, preset=o.preset,
                              config=cfg, recorder=self.recorder, zmq=zmq, allow_remote=o.allow_remote,
-                             events=self.events, dry_run=o.dry_run)
+                             events=self.events, dry_run=o.dry_run, target_system=o.target_system,
+                             vehicle_safety=o.vehicle_safety)
         self.recorder.write({"kind": "run", "t": self.clock.now(), "level": "usrp", "preset": o.preset,
                              "config": cfg, "autopilot": o.autopilot, "dry_run": bool(o.dry_run),
                              "args": o.args, "freq": o.freq, "gain": o.gain, "samp_rate": o.samp_rate,

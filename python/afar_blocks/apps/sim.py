@@ -42,6 +42,8 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from .common import add_autopilot_args  # noqa: E402
+
 PROG = "afar_sim"
 T0_NOMINAL_S = 3.05  # the reading-level runner's takeoff time (its fault times are on the simulation clock)
 MISSION_FILES = ("mission.jsonl", "readings.csv", "samples.csv", "estimates.json", "summary.json",
@@ -80,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-remote", action="store_true", help="allow a --zmq endpoint beyond loopback")
     p.add_argument("--autopilot", metavar="CONNECTION", default=None,
                    help="fly an external MAVLink autopilot (ArduPilot SITL: tcp:127.0.0.1:5760) on its own clock")
+    add_autopilot_args(p)
     p.add_argument("--resume", metavar="LOG", default=None, help="continue the mission of this mission.jsonl")
     p.add_argument("--fault", action="append", default=[], metavar="KIND:T[:S[:INR_DB]]",
                    help="inject a fault at T s after takeoff (repeatable; see below)")
@@ -353,6 +356,8 @@ def _run_iq(args, s, rec, pr, resume, records) -> int:
     def make(endpoint):
         return IqMission(rover=s["rover"], seed=s["seed"], preset=s["preset"], config=s["config"], recorder=rec,
                          zmq=endpoint, allow_remote=args.allow_remote, autopilot=args.autopilot,
+                         target_system=args.target_system,
+                         vehicle_safety=args.vehicle_safety if args.autopilot else None,
                          faults=[f for f in s["faults"] if resume is None or resume.get("t_mission") is None
                                  or f["t"] > resume["t_mission"]],
                          speedup=args.speedup, resume=resume, resume_records=records, events=events,

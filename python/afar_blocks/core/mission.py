@@ -6,7 +6,7 @@ its outbox (:meth:`drain`): ``command`` and ``target`` dicts for the autopilot b
 sample filter, ``estimate``, ``map`` and ``status`` dicts for the monitors and the log. The same object runs in
 the ``mission_control`` GNU Radio block, in the reading-level Monte Carlo and in tests.
 
-Phases: ``preflight`` (wait for the link and a 3D fix) -> ``guided`` -> ``arm`` -> ``takeoff`` (the mission
+Phases: ``preflight`` (wait for the link, a 3D fix and, when the bridge says, ``ready``) -> ``guided`` -> ``arm`` -> ``takeoff`` (the mission
 timer starts when the drone first climbs above 1 m, as the AFAR records define takeoff) -> ``search`` (legs
 from the strategy: fly to a target, optionally hover for a sample, ask for the next) -> ``return`` (RTL or land
 once the last mark is past) -> ``done``. Estimates are published with mark ``"3min"``/``"10min"`` when the
@@ -210,7 +210,7 @@ class Mission:
             up = bool(status.get("up", status.get("ok")))
             if up != self.link_up:
                 self._set_link(up, status.get("detail", ""))
-        elif ev == "target" and status.get("result") == "refused" and self.leg is not None:
+        elif ev == "target" and status.get("result") in ("refused", "not_taken") and self.leg is not None:
             self._log({"kind": "target_refused", "t_mission": self._tm(), "status": status})
             try:
                 self.strategy.target_refused(self.leg, status)
@@ -248,6 +248,8 @@ class Mission:
             return
         if self.cfg.require_gps and not (tel.get("gps_ok", tel.get("gps_fix", 0) >= 3) and _finite(tel.get("lat"))):
             return
+        if not tel.get("ready", True) and not tel.get("armed"):
+            return  # the bridge judges the vehicle not ready to arm yet (EKF, pre-arm checks, its fence setup)
         # On the ground or already flying (a resumed mission): either way, GUIDED first.
         self._set_phase("guided")
 
