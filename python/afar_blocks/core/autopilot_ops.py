@@ -53,6 +53,7 @@ SAFETY_MODES = ("off", "try", "require")
 FENCE_TYPE_ALT_POLYGON = 1 | 4   # AC_Fence: 1 max altitude, 2 circle, 4 polygon, 8 min altitude
 FENCE_ACTION_RTL = 1
 FS_GCS_RTL = 1
+ARM_TEXT_GRACE_S = 0.5          # the texts follow the refusal's COMMAND_ACK (afar-sim-mission: within 1 ms)
 ECHO_TOL_E7 = 50                 # 0.5 m: ArduPilot echoes the target through its own Location (cm) type
 _PT = {"INT8": M.MAV_PARAM_TYPE_INT8, "INT16": M.MAV_PARAM_TYPE_INT16, "REAL32": M.MAV_PARAM_TYPE_REAL32}
 
@@ -76,6 +77,7 @@ class CommandOps:
         self._arm_denials = 0
         self._arm_not_before = -math.inf
         self._arm_texts = collections.deque(maxlen=8)
+        self._arm_report = None  # (op, result name, back-off, final, when): a refusal waiting for its texts
         self._await_echo = None  # the target sent last, until the autopilot shows it took it
         self._safety = {"state": "off" if self.vehicle_safety == "off" else "pending", "detail": "",
                         "steps": [], "step": None, "params": {}, "fence": None}
@@ -94,7 +96,22 @@ class CommandOps:
         if text.startswith(("PreArm:", "Arm:")):
             self._arm_texts.append(text)
 
+    def _report_arm_refusal(self, now):
+        op, name, backoff, final, due = self._arm_report
+        if now < due and op.retry_at is not None and now < op.retry_at:
+            return
+        self._arm_report = None
+        texts = "; ".join(self._arm_texts) or "no reason given"
+        if final:
+            if self._cmd_op is op:
+                self._op_finish(op, name, f"the autopilot refused to arm: {texts}")
+        else:
+            self._status("arm", False, f"the autopilot refused to arm ({name}): {texts}; retry in {backoff:g} s",
+                         tries=op.tries, retry_s=backoff, texts=texts, result=name)
+
     def _tick_ops(self, now, mono, mw):
+        if self._arm_report is not None:
+            self._report_arm_refusal(now)
         op = self._cmd_op
         if op is not None and op.wait_since is not None:
             ready, why = self.readiness()
@@ -147,14 +164,11 @@ class CommandOps:
             self._arm_denials += 1
             backoff = min(self.arm_backoff_s * 2 ** (self._arm_denials - 1), 30.0)
             self._arm_not_before = self.clock.now() + backoff
-            texts = "; ".join(self._arm_texts) or "no reason given"
-            name = RESULT_NAMES.get(result, f"result_{result}")
-            if op.tries < self.arm_tries:
-                op.retry_at = self._arm_not_before
-                self._status("arm", False, f"the autopilot refused to arm ({name}): {texts}; retry in "
-                             f"{backoff:g} s", tries=op.tries, retry_s=backoff, texts=texts, result=name)
-            else:
-                self._op_finish(op, name, f"the autopilot refused to arm: {texts}")
+            final = op.tries >= self.arm_tries
+            op.retry_at = math.inf if final else self._arm_not_before
+            # ArduPilot sends its "Arm: ..." texts just after the ACK: report them a moment later
+            self._arm_report = (op, RESULT_NAMES.get(result, f"result_{result}"), backoff, final,
+                                self.clock.now() + ARM_TEXT_GRACE_S)
         elif result == M.MAV_RESULT_TEMPORARILY_REJECTED and op.tries < op.max_tries:
             op.retry_at = self.clock.now() + min(0.5, self.command_timeout_s / 2)
         else:
