@@ -374,3 +374,149 @@ class CaptureReplay:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class UdpRouter:
+    """A small mavlink-router: a TCP client of the vehicle (as mavlink-router's TcpEndpoint) and UDP endpoints,
+    every whole packet from one side forwarded to all the others. ``normal`` endpoints send to a port where a
+    client listens (the client uses ``udpin:``, as AERPAW exposes the vehicle to the companion); ``server``
+    endpoints bind a port and answer whoever sent last (the client uses ``udpout:``)."""
+
+    def __init__(self, vehicle: str):
+        spec = parse_connection(vehicle)
+        self.tcp = socket.create_connection((spec.host, spec.port), timeout=5)
+        self.tcp.setblocking(False)
+        self.ends = []  # [socket, destination or None, parser]
+        self.parsers = {self.tcp: new_mavlink(0, 0)}
+        self.forwarded = 0
+        self._stop = threading.Event()
+        self._thread = None
+
+    def add_normal(self) -> str:
+        """An endpoint that sends to a free port: returns the ``udpin:`` connection for its client."""
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        self.ends.append([s, ("127.0.0.1", port)])
+        self.parsers[s] = new_mavlink(0, 0)
+        return f"udpin:127.0.0.1:{port}"
+
+    def add_server(self) -> str:
+        """An endpoint bound to a port: returns the ``udpout:`` connection for its client."""
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        self.ends.append([s, None])
+        self.parsers[s] = new_mavlink(0, 0)
+        return f"udpout:127.0.0.1:{s.getsockname()[1]}"
+
+    def start(self):
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _out(self, src, buf):
+        if src is not self.tcp:
+            try:
+                self.tcp.setblocking(True)
+                self.tcp.sendall(buf)
+            except OSError:
+                pass
+            finally:
+                self.tcp.setblocking(False)
+        for end in self.ends:
+            if end[0] is not src and end[1] is not None:
+                try:
+                    end[0].sendto(buf, end[1])
+                except OSError:
+                    pass
+        self.forwarded += 1
+
+    def _run(self):
+        socks = [self.tcp] + [e[0] for e in self.ends]
+        while not self._stop.is_set():
+            r, _, _ = select.select(socks, [], [], 0.05)
+            for s in r:
+                try:
+                    if s is self.tcp:
+                        data = s.recv(65536)
+                        if not data:
+                            return
+                    else:
+                        data, addr = s.recvfrom(65536)
+                        for end in self.ends:
+                            if end[0] is s and end[1] is None:
+                                end[1] = addr  # a server endpoint answers its client
+                except (BlockingIOError, OSError):
+                    continue
+                for m in self.parsers[s].parse_buffer(data) or []:
+                    if m.get_type() != "BAD_DATA":
+                        self._out(s, bytes(m.get_msgbuf()))
+
+    def close(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2)
+        for s in [self.tcp] + [e[0] for e in self.ends]:
+            s.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class GroundStation:
+    """Another ground station on the link (system 255, component 190, MAV_TYPE_GCS): a 1 Hz heartbeat, and
+    requests of its own (a parameter read, a message interval) whose answers are addressed to it. Keeps what
+    it receives."""
+
+    def __init__(self, connection: str, sysid: int = 255, compid: int = 190):
+        from afar_blocks.core.mavlink_transport import open_transport
+        self.tr = open_transport(connection)
+        self.mav = new_mavlink(sysid, compid)
+        self.parser = new_mavlink(0, 0)
+        self.received = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def send(self, msg):
+        self.tr.send(pack(self.mav, msg))
+
+    def _run(self):
+        next_hb = next_req = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self.send(self.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
+            if now >= next_req:
+                next_req = now + 2.0
+                self.send(self.mav.param_request_read_encode(1, 1, b"FENCE_ENABLE", -1))
+                self.send(self.mav.command_long_encode(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                       M.MAVLINK_MSG_ID_VFR_HUD, 500000, 0, 0, 0, 0, 0))
+            r, _, _ = select.select(self.tr.fds(), [], [], 0.02)
+            for fd in r:
+                data = self.tr.on_readable(fd)
+                if data:
+                    self.received += self.parser.parse_buffer(data) or []
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        self.tr.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
