@@ -30,7 +30,8 @@ heartbeats, streams, telemetry, readiness, the wire's last gate) and the command
 Safety: the only way bytes reach the autopilot is :meth:`AutopilotBridge._wire_send`, which admits a short list
 of message types and re-decodes every position target from the very bytes about to be written and checks it
 against the geofence (finite, inside the drone box less the margin, within the altitude limits); take-off
-altitudes and speeds are checked there too. A target that fails is never written (counted as
+altitudes and speeds are checked there too, PARAM_SETs may only tighten the safety parameters, and the mission
+protocol may only carry the drone box's own fence vertices. A target that fails is never written (counted as
 ``fence_blocked``, which should stay 0: the geofence decides first).
 
 Link loss: no HEARTBEAT from the autopilot for ``heartbeat_timeout_s`` (3 s) is reported at once; targets are
