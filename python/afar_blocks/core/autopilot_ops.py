@@ -44,7 +44,7 @@ import math
 import time
 
 from .autopilot_link import (COPTER_MODES, HOLD_MODES, MODE_NAMES, RESULT_NAMES, TYPE_MASK_POS, TYPE_MASK_POS_YAW,
-                             M, _Op)
+                             M, _enum_name, _Op)
 from .geofence import E7, FenceDecision, GeofenceViolation
 from .geodesy import distance_m
 from .messages import COMMAND_ACTIONS
@@ -562,13 +562,20 @@ class CommandOps:
             return
         self._safety_next()
 
-    def _on_mission_request(self, m):
+    def _fence_step(self, m, kind: str):
+        """The set-up step a fence-protocol message from the autopilot answers (None: not ours, not now)."""
         s = self._safety
         st = s.get("step")
-        if (s["state"] != "setting" or st is None or st["kind"] != "upload" or not self._for_us(m)
+        if (s["state"] != "setting" or st is None or st["kind"] != kind or not self._for_us(m)
                 or getattr(m, "mission_type", 0) != M.MAV_MISSION_TYPE_FENCE):
-            return
+            return None
         s["answered"] = True
+        return st
+
+    def _on_mission_request(self, m):
+        st = self._fence_step(m, "upload")
+        if st is None:
+            return
         n = len(self._fence_vertices_e7())
         if not 0 <= m.seq < n:
             self._safety_fail("failed", f"the autopilot asked for fence item {m.seq} of {n}")
@@ -577,24 +584,17 @@ class CommandOps:
         self._safety_send(int(m.seq))
 
     def _on_mission_ack(self, m):
-        s = self._safety
-        st = s.get("step")
-        if (s["state"] != "setting" or st is None or st["kind"] != "upload" or not self._for_us(m)
-                or getattr(m, "mission_type", 0) != M.MAV_MISSION_TYPE_FENCE):
+        if self._fence_step(m, "upload") is None:
             return
-        s["answered"] = True
         if m.type != M.MAV_MISSION_ACCEPTED:
-            self._safety_fail("failed", f"the fence upload was answered {_enum(m.type, 'MAV_MISSION_RESULT')}")
+            self._safety_fail("failed", f"the fence upload was answered {_enum_name('MAV_MISSION_RESULT', m.type)}")
             return
         self._safety_next()
 
     def _on_mission_count(self, m):
-        s = self._safety
-        st = s.get("step")
-        if (s["state"] != "setting" or st is None or st["kind"] != "download" or not self._for_us(m)
-                or getattr(m, "mission_type", 0) != M.MAV_MISSION_TYPE_FENCE or st["count"] is not None):
+        st = self._fence_step(m, "download")
+        if st is None or st["count"] is not None:
             return
-        s["answered"] = True
         n = len(self._fence_vertices_e7())
         if m.count != n:
             self._safety_fail("failed", f"the fence read back has {m.count} items, {n} were uploaded")
@@ -604,10 +604,8 @@ class CommandOps:
 
     def _on_mission_item_int(self, m):
         s = self._safety
-        st = s.get("step")
-        if (s["state"] != "setting" or st is None or st["kind"] != "download" or not self._for_us(m)
-                or getattr(m, "mission_type", 0) != M.MAV_MISSION_TYPE_FENCE or st["count"] is None
-                or m.seq != st["seq"]):
+        st = self._fence_step(m, "download")
+        if st is None or st["count"] is None or m.seq != st["seq"]:
             return
         la, lo = self._fence_vertices_e7()[m.seq]
         if (m.command != M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION or (m.x, m.y) != (la, lo)
@@ -622,11 +620,6 @@ class CommandOps:
         if st["seq"] >= st["count"]:
             s["fence"] = list(st["items"])
             self._safety_next()
-
-
-def _enum(value: int, enum: str) -> str:
-    e = M.enums.get(enum, {}).get(value)
-    return e.name if e is not None else str(value)
 
 
 CommandOps._OPS_HANDLERS = {"PARAM_VALUE": CommandOps._on_param_value,
