@@ -59,7 +59,7 @@ class mini_mission(gr.basic_block):
 
 def test_block_in_a_flowgraph_messages_in_and_out_and_clean_stop():
     clock = ScaledClock(K)
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock) as v:
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, ready_delay_s=0) as v:  # ready at once: not the topic
         tb = gr.top_block("mavlink_bridge test")
         bridge = afar_blocks.mavlink_bridge(connection=v.address, clock=clock, command_timeout_s=3.0)
         mission = mini_mission()

@@ -24,7 +24,7 @@ def wall(sim_s):
 @pytest.fixture
 def flying():
     clock = ScaledClock(K)
-    v = VehicleSim("tcp:127.0.0.1:0", clock=clock, seed=3).start()
+    v = VehicleSim("tcp:127.0.0.1:0", clock=clock, seed=3, ready_delay_s=0).start()  # ready at once: not the topic
     rec = Recorder()
     b = AutopilotBridge(v.address, clock=clock, on_status=rec.on_status, on_telemetry=rec.on_telemetry,
                         command_timeout_s=3.0).start()

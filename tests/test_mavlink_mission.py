@@ -108,7 +108,8 @@ def test_a_sitl_style_pymavlink_script_flies_the_emulator_unchanged():
     """What a ground station written for SITL does: mavutil tcp:...:5760-style connection, wait_heartbeat,
     set_mode('GUIDED'), arducopter_arm, takeoff, REQUEST_DATA_STREAM, params, RTL."""
     from pymavlink import mavutil
-    with VehicleProcess("--listen", "tcp:127.0.0.1:0", "--speedup", str(K)) as vp:
+    # ready at once: this script arms without waiting (test_emulator_conformance runs one that waits, as SITL needs)
+    with VehicleProcess("--listen", "tcp:127.0.0.1:0", "--speedup", str(K), "--ready-delay", "0") as vp:
         m = mavutil.mavlink_connection(vp.address, source_system=255)
         try:
             assert m.wait_heartbeat(timeout=10) is not None

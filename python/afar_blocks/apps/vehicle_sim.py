@@ -18,7 +18,7 @@ import threading
 import time
 
 from ..core.clock import ScaledClock
-from ..sim.vehicle import DEFAULT_HOME, PARAMS, VehicleSim
+from ..sim.vehicle import DEFAULT_HOME, PARAMS, VehicleParams, VehicleSim
 
 
 def _home(s: str):
@@ -36,15 +36,15 @@ def _home(s: str):
 def _param(s: str):
     name, sep, val = s.partition("=")
     name = name.strip().upper()
-    if not sep or name not in PARAMS or PARAMS[name][0] is None:
+    if not sep or name not in PARAMS or not PARAMS[name].writable:
         raise argparse.ArgumentTypeError(f"--param {s!r}: expected NAME=VALUE with NAME one of "
-                                         f"{', '.join(k for k, v in PARAMS.items() if v[0])}")
+                                         f"{', '.join(k for k, v in PARAMS.items() if v.writable)}")
     try:
         v = float(val)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--param {s!r}: {val!r} is not a number") from None
-    attr, scale, _ = PARAMS[name]
-    return attr, v * scale
+    spec = PARAMS[name]
+    return spec.attr, v * spec.scale
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,12 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
                          f"{DEFAULT_HOME[0]},{DEFAULT_HOME[1]},{DEFAULT_HOME[2]:g},{DEFAULT_HOME[3]:g})")
     ap.add_argument("--speedup", type=float, default=1.0, help="run K times faster than real time (default 1)")
     ap.add_argument("--seed", type=int, default=0, help="GPS noise seed (default 0)")
-    ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (SYSID_THISMAV, default 1)")
+    ap.add_argument("--sysid", type=int, default=1, help="MAVLink system id (SYSID_THISMAV, 1..255, default 1)")
     ap.add_argument("--signing-key", default="", help="MAVLink 2 signing key (64 hex digits or a passphrase)")
-    ap.add_argument("--gps-delay", type=float, default=0.0, help="seconds after boot before the first 3D fix")
+    ap.add_argument("--gps-delay", type=float, default=0.0, help="no 3D fix before this many seconds after boot")
+    ap.add_argument("--ready-delay", type=float, default=None,
+                    help="seconds after boot until the EKF uses the GPS and arming is allowed (default "
+                         f"{VehicleParams.ready_delay_s:g}, as ArduCopter 4.5.6 SITL; 0: ready at once)")
     ap.add_argument("--gps-noise", type=float, default=None, help="1-sigma horizontal position error, m")
     ap.add_argument("--default-rate", type=float, default=None,
-                    help="Hz of the position/attitude/status streams before any request (default 4; 0: none)")
+                    help="Hz of the position/attitude/status streams before any request (default 0: none, "
+                         "as SITL)")
     ap.add_argument("--param", type=_param, action="append", default=[],
                     help="ArduPilot parameter in its own units, e.g. WPNAV_SPEED=500 (repeatable)")
     ap.add_argument("--truth", default="", help="write the true state as JSON lines to this file")
@@ -81,6 +85,8 @@ def main(argv=None) -> int:
     over = dict(args.param)
     if args.gps_delay:
         over["gps_fix_delay_s"] = args.gps_delay
+    if args.ready_delay is not None:
+        over["ready_delay_s"] = args.ready_delay
     if args.gps_noise is not None:
         over["gps_noise_m"] = args.gps_noise
     if args.default_rate is not None:

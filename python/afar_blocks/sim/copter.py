@@ -229,6 +229,11 @@ class Copter:
         if bad:
             raise ValueError(f"unknown vehicle parameter(s): {', '.join(bad)}")
         self.params = replace(p, **param_overrides)
+        for name in _INT_FIELDS:  # parameters ArduPilot holds as integers (FENCE_TYPE is a bit mask)
+            v = getattr(self.params, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"{name} must be a number, got {v!r}")
+            setattr(self.params, name, int(round(v)))
         if not self.params.physics_hz > 0:
             raise ValueError("physics_hz must be positive")
         for name in ("ready_delay_s", "takeoff_delay_s", "land_detect_s"):
@@ -265,10 +270,17 @@ class Copter:
         return STAGES[stage] * self.params.ready_delay_s
 
     def _reached(self, stage: str) -> bool:
-        return self._tb >= self._stage_t(stage)
+        return self._tb + self._boot_skip_s >= self._stage_t(stage)
+
+    def skip_readiness(self) -> None:
+        """Make the copter ready now, as if its boot were over (GPS, EKF origin, pre-arm checks, EKF using the
+        GPS), without moving its clock: for offline missions that do not model a ground station's wait."""
+        with self._lock:
+            self._boot_skip_s = max(self._boot_skip_s, self.params.ready_delay_s)
+            self._boot_step()
 
     def _gps_ok(self) -> bool:
-        return (self._tb >= self.params.gps_fix_delay_s and self._reached("gps")
+        return (self._tb + self._boot_skip_s >= self.params.gps_fix_delay_s and self._reached("gps")
                 and self._tb >= self._drop_until)
 
     def _origin_set(self) -> bool:
@@ -404,20 +416,14 @@ class Copter:
             if code == RTL:
                 self._rtl_phase = "climb"
                 self._rtl_alt_now = max(self._u, self.params.rtl_alt)
-            if airborne:  # a vehicle in flight has long been ready: skip the boot timeline
-                self._skip_boot()
+            if airborne:  # a vehicle in flight has long been ready
+                self._boot_skip_s = max(self._boot_skip_s, self.params.ready_delay_s, self.params.gps_fix_delay_s)
+                self._boot_step()
             self._history.clear()
             self._history.append((self._t_clock, self._e, self._n, self._u, 0.0, 0.0, 0.0, self._yaw, 0.0, 0.0,
                                   (self._armed, MODE_NAMES[code], code, self._landed, 3 if self._gps_ok() else 1,
                                    self._battery_pct(), self._voltage())))
             return self._state_locked()
-
-    def _skip_boot(self):
-        self._tb = max(self._tb, self.params.ready_delay_s, self.params.gps_fix_delay_s)
-        self._boot_next = len(BOOT_TIMELINE)
-        self._origin_t = self._tb
-        self._ekf_uses_gps = True
-        self._prearm_report_t = self._tb + PREARM_PERIOD_S
 
     def state(self) -> VehicleState:
         """The true state now (thread-safe)."""
@@ -491,6 +497,7 @@ class Copter:
         self._fix_reported = None
         self._ekf_failsafe_done = False
         self._boot_next = 0
+        self._boot_skip_s = 0.0          # skip_readiness(): the boot timeline counts as this much further on
         self._origin_t = None
         self._ekf_uses_gps = False
         self._prearm_report_t = PREARM_PERIOD_S - 1.0
@@ -799,7 +806,10 @@ class Copter:
             self._takeoff_at = None
             self._landed = False
             self._land_detect_at = None
-            self._target = (self._e, self._n, self._takeoff_alt)
+            if self._guided_target is None:
+                self._target = (self._e, self._n, self._takeoff_alt)
+            else:  # a GUIDED target taken during the spool-up replaced the take-off
+                self._takeoff_alt = None
         flying = self._armed and not self._landed
         if flying:
             mode = self._mode

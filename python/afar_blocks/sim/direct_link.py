@@ -5,7 +5,8 @@ a real flowgraph, and keeps what matters to a mission's outcome identical: the s
 target (:class:`~afar_blocks.core.geofence.Geofence`), the same MAVLink messages reach the same vehicle emulator
 (:class:`~afar_blocks.sim.vehicle.VehicleSim`, stepped offline), and the same conversion turns its
 GLOBAL_POSITION_INT into ``telemetry`` (:func:`~afar_blocks.core.autopilot.position_telemetry`). What it drops
-is the wire itself (bytes, retries, ACK timing), which the MAVLink tests and the IQ-level twin exercise.
+is the wire itself (bytes, retries, ACK timing), which the MAVLink tests and the IQ-level twin exercise, and the
+wait for the vehicle's readiness after boot (skipped: it comes before the mission clock starts).
 Single-threaded and deterministic: the caller advances time with :meth:`step`.
 """
 from __future__ import annotations
@@ -47,6 +48,9 @@ class DirectLink:
         self.counters = {"targets_in": 0, "targets_refused": 0, "targets_clipped": 0, "commands": 0,
                          "commands_refused": 0}
         vehicle.capture = self._on_vehicle_msg
+        # the vehicle's boot (GPS, EKF, pre-arm checks: ~40 s in SITL) is what a ground station waits out before
+        # its mission, whose clock starts at take-off; a reading-level mission starts with it done
+        vehicle.skip_readiness()
         iv_us = int(1e6 / telemetry_hz)
         for mid in STREAMS:
             self._vehicle_cmd(M.MAV_CMD_SET_MESSAGE_INTERVAL, mid, iv_us)

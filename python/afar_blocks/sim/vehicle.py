@@ -643,8 +643,8 @@ class VehicleSim(Copter):
         self.received_targets.append(rec)
         if self._mode != GUIDED:
             rec["reason"] = "not in GUIDED"
-        elif not self._armed or self._landed:
-            rec["reason"] = "not flying"
+        elif not self._armed or (self._landed and self._takeoff_at is None):
+            rec["reason"] = "not flying"  # (during the take-off's spool-up it is taken: flown once airborne)
         elif m.type_mask & 7:
             rec["reason"] = "position ignored in type_mask (only position targets are emulated)"
         elif not (abs(m.lat_int) <= 900_000_000 and abs(m.lon_int) <= 1_800_000_000) or (m.lat_int == 0 and
