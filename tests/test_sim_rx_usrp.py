@@ -50,7 +50,7 @@ def _file_rx(path):
 def _fly(recording, tmp_path, *extra, seconds=6.0):
     from afar_blocks.apps import rx_usrp
     from afar_blocks.core.clock import WallClock
-    veh = VehicleSim("tcp:127.0.0.1:0", clock=WallClock(), seed=1).start()
+    veh = VehicleSim("tcp:127.0.0.1:0", clock=WallClock(), seed=1, ready_delay_s=0).start()  # 6 s of real time
     try:
         out = tmp_path / "flight"
         rc = rx_usrp.main(["--autopilot", veh.address, "--out", str(out), "--zmq", "none", "-q",

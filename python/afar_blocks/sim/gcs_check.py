@@ -168,6 +168,19 @@ class Gcs:
             alt, 0, 0, 0, 0, 0, 0, 0, 0))
         return lat
 
+    def wait_resending(self, north_m: float, pred, session_s: float, what: str):
+        """Wait for ``pred()`` while sending the target ``north_m`` north at 1 Hz (as the SITL scripts did)."""
+        nxt = [self.now() + 1.0]
+
+        def check(m):
+            if self.now() >= nxt[0]:
+                nxt[0] += 1.0
+                self.target(north_m)
+            return pred()
+
+        self.target(north_m)
+        return self.wait(check, session_s, what)
+
     def north_m(self) -> float:
         home = self.last.get("HOME_POSITION")
         return 0.0 if home is None else (self.lat - home.latitude) / 1e7 * M_PER_DEG_LAT
@@ -176,144 +189,128 @@ class Gcs:
         self.wait(lambda m: not self.armed, session_s, "DISARMED")
 
 
-def guided_check(conn: str, now=time.time, log=None, wall_limit_s: float = 300.0, boot_t=None):
+def _session(body, conn, now, log, wall_limit_s, boot_t):
     g = Gcs(conn, now, wall_limit_s, log, boot_t)
+    res = {}
     try:
         g.start()
-        g.send(g.m.mav.command_long_encode(g.target_sys, g.target_comp, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                           M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 200000, 0, 0, 0, 0, 0))
-        g.armable()
-        res = g.guided_arm_takeoff(40.0)
-        g.wait(lambda m: "HOME_POSITION" in g.last, 5, "HOME_POSITION")
-        t_go = g.t()
-        g.target(100.0)
-        nxt = [g.now() + 1.0]
-
-        def at_target(m):
-            if g.now() >= nxt[0]:
-                nxt[0] += 1.0
-                g.target(100.0)
-            return g.north_m() >= 97.0
-
-        g.wait(at_target, 60, "the target 100 m north")
-        res["to_target_s"] = g.t() - t_go
-        res["land_ack"] = g.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)
-        g.wait_disarmed()
+        body(g, res)
         res["passed"] = True
         return g.records, res
     finally:
         g.close()
+
+
+def guided_check(conn: str, now=time.time, log=None, wall_limit_s: float = 300.0, boot_t=None):
+    return _session(_guided, conn, now, log, wall_limit_s, boot_t)
 
 
 def fence_check(conn: str, now=time.time, log=None, wall_limit_s: float = 300.0, boot_t=None):
-    g = Gcs(conn, now, wall_limit_s, log, boot_t)
-    res = {}
-    try:
-        g.start()
-        res["fence_status_ack"] = g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_FENCE_STATUS, 1e6)
-        res["params"] = {}
-        for name, val in (("FENCE_TYPE", 7), ("FENCE_ALT_MAX", 100), ("FENCE_RADIUS", 300), ("FENCE_ACTION", 1),
-                          ("FENCE_MARGIN", 2)):
-            before = g.param(name)
-            after = g.param(name, val)
-            res["params"][name] = (before, after)
-        res["params"]["FENCE_ENABLE"] = (g.param("FENCE_ENABLE"), None)
-        # upload: MISSION_COUNT, then answer each MISSION_REQUEST with MISSION_ITEM_INT
-        n = len(FENCE_POLYGON_E7)
-        g.send(g.m.mav.mission_count_encode(g.target_sys, g.target_comp, n, M.MAV_MISSION_TYPE_FENCE))
-        res["requests"] = []
-        while True:
-            m = g.wait(lambda m: m is not None and m.get_type() in ("MISSION_REQUEST", "MISSION_REQUEST_INT",
-                                                                      "MISSION_ACK"), 5, "MISSION_REQUEST/ACK")
-            if m.get_type() == "MISSION_ACK":
-                res["upload_ack"] = (m.type, m.mission_type)
-                break
-            res["requests"].append(m.get_type())
-            x, y = FENCE_POLYGON_E7[m.seq]
-            g.send(g.m.mav.mission_item_int_encode(g.target_sys, g.target_comp, m.seq, M.MAV_FRAME_GLOBAL,
-                                                   M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, n, 0, 0, 0,
-                                                   x, y, 0, M.MAV_MISSION_TYPE_FENCE))
-        # read back
-        g.send(g.m.mav.mission_request_list_encode(g.target_sys, g.target_comp, M.MAV_MISSION_TYPE_FENCE))
-        cnt = g.wait(lambda m: m is not None and m.get_type() == "MISSION_COUNT", 5, "MISSION_COUNT")
-        back = []
-        for seq in range(cnt.count):
-            g.send(g.m.mav.mission_request_int_encode(g.target_sys, g.target_comp, seq, M.MAV_MISSION_TYPE_FENCE))
-            it = g.wait(lambda m: m is not None and m.get_type() == "MISSION_ITEM_INT" and m.seq == seq, 5,
-                        f"MISSION_ITEM_INT {seq}")
-            back.append((it.x, it.y, it.command, it.frame, it.param1))
-        g.send(g.m.mav.mission_ack_encode(g.target_sys, g.target_comp, M.MAV_MISSION_ACCEPTED,
-                                          M.MAV_MISSION_TYPE_FENCE))
-        res["read_back"] = back
-        res["enable_param"] = g.param("FENCE_ENABLE", 1)
-        res["enable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 1)
-        g.armable()
-        res.update(g.guided_arm_takeoff(40.0))
-        # phase A: a target 80 m south (outside the polygon) for 20 s: silently refused
-        n0 = g.north_m()
-        start = len(g.records)
-        g.idle(20.0, lambda: g.target(-80.0))
-        seen = [r.msg.get_type() for r in g.records[start:] if r.from_vehicle]
-        res["refused"] = {"echoes": seen.count("POSITION_TARGET_GLOBAL_INT"), "acks": seen.count("COMMAND_ACK"),
-                          "moved_m": abs(g.north_m() - n0), "mode": g.mode}
-        # phase B: fence off, the target taken, fence on again; the breach
-        res["disable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 0)
-        g.target(-80.0)
-        g.wait(lambda m: m is not None and m.get_type() == "POSITION_TARGET_GLOBAL_INT", 5, "the target's echo")
-        res["reenable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 1)
-        nxt = [g.now() + 1.0]
-
-        def breached(m):
-            if g.now() >= nxt[0]:
-                nxt[0] += 1.0
-                g.target(-80.0)
-            return g.mode == 6
-
-        g.wait(breached, 60, "the breach (RTL)")
-        res["breach_t"] = g.t()
-        g.idle(2.0)
-        fs = g.last.get("FENCE_STATUS")
-        res["fence_status"] = None if fs is None else (fs.breach_status, fs.breach_count, fs.breach_type)
-        res["min_north_m"] = g.north_m()
-
-        def track(m):
-            res["min_north_m"] = min(res["min_north_m"], g.north_m())
-            return not g.armed
-        g.wait(track, 240, "DISARMED after the return")
-        res["passed"] = True
-        return g.records, res
-    finally:
-        g.close()
+    return _session(_fence, conn, now, log, wall_limit_s, boot_t)
 
 
 def failsafe_check(conn: str, now=time.time, log=None, wall_limit_s: float = 300.0, boot_t=None):
-    g = Gcs(conn, now, wall_limit_s, log, boot_t)
-    res = {}
-    try:
-        g.start()
-        res["params"] = {"FS_GCS_ENABLE": (g.param("FS_GCS_ENABLE"), g.param("FS_GCS_ENABLE", 1)),
-                         "FS_GCS_TIMEOUT": (g.param("FS_GCS_TIMEOUT"), g.param("FS_GCS_TIMEOUT", 5)),
-                         "SYSID_MYGCS": (g.param("SYSID_MYGCS"), None)}
-        g.armable()
-        res.update(g.guided_arm_takeoff(40.0))
-        g.idle(12.0, lambda: g.target(60.0))
-        g.heartbeats = False
-        res["silent_t"] = g.t()
-        t_last_hb = max(r.t for r in g.records if not r.from_vehicle and r.msg.get_type() == "HEARTBEAT")
-        g.wait(lambda m: g.mode == 6, 30, "RTL on the GCS failsafe")
-        res["failsafe_after_s"] = g.now() - t_last_hb
-        res["status_in_failsafe"] = g.status
-        g.wait_disarmed(240)
-        g.idle(3.0)
-        g.heartbeats = True
-        g._next_hb = 0.0
-        g.wait(lambda m: m is not None and m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe Cleared", 10,
-               "GCS Failsafe Cleared")
-        g.wait(lambda m: g.status == M.MAV_STATE_STANDBY, 10, "STANDBY")
-        g.idle(3.0)
-        res["final_mode"] = g.mode
-        res["passed"] = True
-        return g.records, res
-    finally:
-        g.close()
+    return _session(_failsafe, conn, now, log, wall_limit_s, boot_t)
 
+
+def _guided(g: Gcs, res: dict):
+    g.send(g.m.mav.command_long_encode(g.target_sys, g.target_comp, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                       M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 200000, 0, 0, 0, 0, 0))
+    g.armable()
+    res.update(g.guided_arm_takeoff(40.0))
+    g.wait(lambda m: "HOME_POSITION" in g.last, 5, "HOME_POSITION")
+    t_go = g.t()
+    g.wait_resending(100.0, lambda: g.north_m() >= 97.0, 60, "the target 100 m north")
+    res["to_target_s"] = g.t() - t_go
+    res["land_ack"] = g.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 9)
+    g.wait_disarmed()
+
+
+def _fence(g: Gcs, res: dict):
+    res["fence_status_ack"] = g.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_FENCE_STATUS, 1e6)
+    res["params"] = {}
+    for name, val in (("FENCE_TYPE", 7), ("FENCE_ALT_MAX", 100), ("FENCE_RADIUS", 300), ("FENCE_ACTION", 1),
+                      ("FENCE_MARGIN", 2)):
+        before = g.param(name)
+        after = g.param(name, val)
+        res["params"][name] = (before, after)
+    res["params"]["FENCE_ENABLE"] = (g.param("FENCE_ENABLE"), None)
+    # upload: MISSION_COUNT, then answer each MISSION_REQUEST with MISSION_ITEM_INT
+    n = len(FENCE_POLYGON_E7)
+    g.send(g.m.mav.mission_count_encode(g.target_sys, g.target_comp, n, M.MAV_MISSION_TYPE_FENCE))
+    res["requests"] = []
+    while True:
+        m = g.wait(lambda m: m is not None and m.get_type() in ("MISSION_REQUEST", "MISSION_REQUEST_INT",
+                                                                  "MISSION_ACK"), 5, "MISSION_REQUEST/ACK")
+        if m.get_type() == "MISSION_ACK":
+            res["upload_ack"] = (m.type, m.mission_type)
+            break
+        res["requests"].append(m.get_type())
+        x, y = FENCE_POLYGON_E7[m.seq]
+        g.send(g.m.mav.mission_item_int_encode(g.target_sys, g.target_comp, m.seq, M.MAV_FRAME_GLOBAL,
+                                               M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, 0, 1, n, 0, 0, 0,
+                                               x, y, 0, M.MAV_MISSION_TYPE_FENCE))
+    # read back
+    g.send(g.m.mav.mission_request_list_encode(g.target_sys, g.target_comp, M.MAV_MISSION_TYPE_FENCE))
+    cnt = g.wait(lambda m: m is not None and m.get_type() == "MISSION_COUNT", 5, "MISSION_COUNT")
+    back = []
+    for seq in range(cnt.count):
+        g.send(g.m.mav.mission_request_int_encode(g.target_sys, g.target_comp, seq, M.MAV_MISSION_TYPE_FENCE))
+        it = g.wait(lambda m: m is not None and m.get_type() == "MISSION_ITEM_INT" and m.seq == seq, 5,
+                    f"MISSION_ITEM_INT {seq}")
+        back.append((it.x, it.y, it.command, it.frame, it.param1))
+    g.send(g.m.mav.mission_ack_encode(g.target_sys, g.target_comp, M.MAV_MISSION_ACCEPTED,
+                                      M.MAV_MISSION_TYPE_FENCE))
+    res["read_back"] = back
+    res["enable_param"] = g.param("FENCE_ENABLE", 1)
+    res["enable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 1)
+    g.armable()
+    res.update(g.guided_arm_takeoff(40.0))
+    # phase A: a target 80 m south (outside the polygon) for 20 s: silently refused
+    n0 = g.north_m()
+    start = len(g.records)
+    g.idle(20.0, lambda: g.target(-80.0))
+    seen = [r.msg.get_type() for r in g.records[start:] if r.from_vehicle]
+    res["refused"] = {"echoes": seen.count("POSITION_TARGET_GLOBAL_INT"), "acks": seen.count("COMMAND_ACK"),
+                      "moved_m": abs(g.north_m() - n0), "mode": g.mode}
+    # phase B: fence off, the target taken, fence on again; the breach
+    res["disable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 0)
+    g.target(-80.0)
+    g.wait(lambda m: m is not None and m.get_type() == "POSITION_TARGET_GLOBAL_INT", 5, "the target's echo")
+    res["reenable_ack"] = g.command(M.MAV_CMD_DO_FENCE_ENABLE, 1)
+    g.wait_resending(-80.0, lambda: g.mode == 6, 60, "the breach (RTL)")
+    res["breach_t"] = g.t()
+    g.idle(2.0)
+    fs = g.last.get("FENCE_STATUS")
+    res["fence_status"] = None if fs is None else (fs.breach_status, fs.breach_count, fs.breach_type)
+    res["min_north_m"] = g.north_m()
+
+    def track(m):
+        res["min_north_m"] = min(res["min_north_m"], g.north_m())
+        return not g.armed
+
+    g.wait(track, 240, "DISARMED after the return")
+
+
+def _failsafe(g: Gcs, res: dict):
+    res["params"] = {"FS_GCS_ENABLE": (g.param("FS_GCS_ENABLE"), g.param("FS_GCS_ENABLE", 1)),
+                     "FS_GCS_TIMEOUT": (g.param("FS_GCS_TIMEOUT"), g.param("FS_GCS_TIMEOUT", 5)),
+                     "SYSID_MYGCS": (g.param("SYSID_MYGCS"), None)}
+    g.armable()
+    res.update(g.guided_arm_takeoff(40.0))
+    g.idle(12.0, lambda: g.target(60.0))
+    g.heartbeats = False
+    res["silent_t"] = g.t()
+    t_last_hb = max(r.t for r in g.records if not r.from_vehicle and r.msg.get_type() == "HEARTBEAT")
+    g.wait(lambda m: g.mode == 6, 30, "RTL on the GCS failsafe")
+    res["failsafe_after_s"] = g.now() - t_last_hb
+    res["status_in_failsafe"] = g.status
+    g.wait_disarmed(240)
+    g.idle(3.0)
+    g.heartbeats = True
+    g._next_hb = 0.0
+    g.wait(lambda m: m is not None and m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe Cleared", 10,
+           "GCS Failsafe Cleared")
+    g.wait(lambda m: g.status == M.MAV_STATE_STANDBY, 10, "STANDBY")
+    g.idle(3.0)
+    res["final_mode"] = g.mode
