@@ -1,9 +1,10 @@
 """The emulator beside ArduCopter 4.5.6 SITL: readiness delay, take-off times, message rates, in one run.
 
-    .venv/bin/python bench/bench_emulator.py [--speedup 20]
+    .venv/bin/python bench/bench_emulator.py [--speedup 10]
 
 Profiles the SITL captures (../shared/data/ardupilot-sitl/*.tlog) and the same ground-station sequences run
-against afar_vehicle_sim (in-process, K x real time, loopback TCP, plain pymavlink), prints a table and the
+against afar_vehicle_sim (in-process, K x real time, loopback TCP, plain pymavlink; what the vehicle sent taken
+at its socket, as the captures' tap took SITL's), prints a table and the
 ratios, and writes out/bench/emulator.json. Times are seconds since the vehicle booted (SITL: since its first
 heartbeat, which it sends when the client connects); rates are Hz in the flight window (40 m reached -> LAND/RTL).
 The wall and CPU time of each emulator run are printed too (CPU: process time of this process, which runs both
@@ -35,12 +36,14 @@ SHOWN = ("HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS", "GPS_RAW_
 
 def emulate(script, k: float):
     clock = ScaledClock(k)
+    tapped = []
     w0, c0 = time.monotonic(), time.process_time()
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1) as v:
-        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=300,
-                           boot_t=v.clock_at_boot)
-        prof = cp.profile(recs, t_boot0=v.clock_at_boot)
-    return prof, res, time.monotonic() - w0, time.process_time() - c0
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1, disarm_delay=60.0) as v:  # see the tests
+        v.tap = lambda tb, m: tapped.append(cp.Record(v.clock_at_boot + tb, m, True))  # at the socket, as a tap
+        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=300)
+        v.tap = None
+    recs = sorted([r for r in recs if not r.from_vehicle] + tapped, key=lambda r: r.t)
+    return cp.profile(recs, t_boot0=v.clock_at_boot), res, time.monotonic() - w0, time.process_time() - c0
 
 
 def row(p: cp.Profile) -> dict:
@@ -52,7 +55,7 @@ def row(p: cp.Profile) -> dict:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--speedup", type=float, default=20.0)
+    ap.add_argument("--speedup", type=float, default=10.0)
     args = ap.parse_args(argv)
     out = {"speedup": args.speedup, "captures": {}}
     for name, script in RUNS:

@@ -1,5 +1,5 @@
 """Conformance (b): the ground-station sequences of the ArduCopter 4.5.6 SITL captures, run against the emulator
-(sped up, over a real loopback socket, plain pymavlink), compared with the captures themselves.
+(at 10x, over a real loopback socket, plain pymavlink), compared with the captures themselves.
 
 Tolerances, and where they come from (the captures: ../shared/data/ardupilot-sitl/):
 - readiness delay (GPS fix >= 3, EKF_STATUS_REPORT absolute position without constant-position mode, SYS_STATUS
@@ -35,7 +35,7 @@ from afar_blocks.sim.vehicle import VehicleSim
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-sitl"
 if not DATA.is_dir():
     DATA = Path("/work/shared/data/ardupilot-sitl")
-K = 20.0
+K = 10.0  # ~30 streams x 4 Hz x K messages per wall second for a pymavlink script on a shared 2-core machine
 HOME = (35.727436, -78.696587, 0.0, 0.0)  # SITL's --home of the captures
 READY_TOL_S = 2.5
 CLIMB_TOL_S = 1.5
@@ -54,15 +54,22 @@ def _capture(name):
 
 
 def _emulate(script):
-    """Run one of the ground-station scripts against the emulator at K x real time; records are stamped with
-    the vehicle's own time (time_boot_ms where the message has it, else its physics time at arrival), immune to
-    the emulator or the script lagging the clock on a loaded machine."""
+    """Run one of the ground-station scripts against the emulator at K x real time. What the vehicle sent is
+    taken where the captures took it, at the vehicle's socket (``VehicleSim.tap``, on the vehicle's clock), and
+    merged with what the script sent (stamped with the vehicle's time when it sent it): a script falling behind
+    on a loaded machine then changes nothing measured."""
     clock = ScaledClock(K)
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1) as v:
-        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=120,
-                           boot_t=v.clock_at_boot)
-        assert v.stats().get("internal_errors", 0) == 0
-        return cp.profile(recs, t_boot0=v.clock_at_boot), res, recs, v
+    tapped = []
+    # DISARM_DELAY 60 s: at 10x, SITL's 10 s are one wall second, which a stalled script on a loaded machine
+    # can spend between its arming and its take-off (none of the captures waits that long: ~1 s)
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1, disarm_delay=60.0) as v:
+        v.tap = lambda tb, m: tapped.append(cp.Record(v.clock_at_boot + tb, m, True))
+        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=120)
+        st = v.stats()
+        assert st.get("internal_errors", 0) == 0
+        v.tap = None
+    recs = sorted([r for r in recs if not r.from_vehicle] + tapped, key=lambda r: r.t)
+    return cp.profile(recs, t_boot0=v.clock_at_boot), res, recs, v
 
 
 def _long_heartbeat_states(records):

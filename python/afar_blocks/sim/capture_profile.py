@@ -81,7 +81,8 @@ def profile(records, *, alt_m: float = 40.0, alt_frac: float = 0.95, windows=Non
     on the records' clock if given (the emulator's), else the first vehicle HEARTBEAT (SITL starts when its
     first client connects on serial0, so its first heartbeat is its boot, within a second).
     ``at_alt`` is the first GLOBAL_POSITION_INT at ``alt_frac * alt_m`` above home after arming. Rate windows:
-    ``boot`` (5 s .. ready: AHRS2 and ESC_TELEMETRY start ~3 and ~4.8 s after boot), ``flight`` (at_alt .. land) and ``landing`` (land .. disarmed), unless
+    ``boot`` (5 s, or 1 s after the streams start if later, .. ready: AHRS2 and ESC_TELEMETRY start ~3 and ~4.8 s
+    after boot), ``flight`` (at_alt .. land) and ``landing`` (land .. disarmed), unless
     ``windows`` ({name: (t0, t1)}) is given."""
     recs = [r for r in records]
     hb0 = next((r.t for r in recs if r.from_vehicle and r.msg.get_type() == "HEARTBEAT"), None)
@@ -136,8 +137,9 @@ def profile(records, *, alt_m: float = 40.0, alt_frac: float = 0.95, windows=Non
             ph["ready"] = t
     if windows is None:
         windows = {}
-        if "ready" in ph:
-            windows["boot"] = (5.0, ph["ready"])
+        t_streams = next((r.t - hb0 for r in recs if r.from_vehicle and r.msg.get_type() == "SYS_STATUS"), None)
+        if "ready" in ph and t_streams is not None:
+            windows["boot"] = (max(5.0, t_streams + 1.0), ph["ready"])
         if "at_alt" in ph and "land" in ph:
             windows["flight"] = (ph["at_alt"], ph["land"])
         if "land" in ph and "disarmed" in ph:

@@ -153,6 +153,8 @@ class Gcs:
             raise CheckFailed(f"arming refused ({res['arm_ack']})")
         self.wait(lambda m: self.armed, 5, "ARMED")
         res["takeoff_ack"] = self.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt)
+        if res["takeoff_ack"] != M.MAV_RESULT_ACCEPTED:
+            raise CheckFailed(f"take-off refused ({res['takeoff_ack']}; armed {self.armed})")
         self.wait(lambda m: self.rel_alt >= 0.95 * alt, 120, f"{0.95 * alt:.0f} m")
         self.log(f"[{self.t():7.1f}s] reached {self.rel_alt:.1f} m")
         return res

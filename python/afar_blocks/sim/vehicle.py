@@ -83,6 +83,7 @@ class VehicleSim(Copter):
         self._truth = None
         self.on_send = on_send
         self.capture = None  # offline use: a callable that receives every message the vehicle would send
+        self.tap = None      # a callable (t_boot, message) for every message sent on the socket
         self._stop = threading.Event()
         self._tr = None
         self._tr_gen = 0
@@ -316,6 +317,8 @@ class VehicleSim(Copter):
             self.counters["tx_dropped"] += 1
             return
         self.counters["tx_messages"] += 1
+        if self.tap is not None:  # every message that went on the wire, with its time: like a capture's tap
+            self.tap(self._tb, msg)
         cb = self.on_send
         if cb is not None:
             try:
