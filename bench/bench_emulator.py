@@ -15,13 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from pathlib import Path
 
-from afar_blocks.core.clock import ScaledClock
 from afar_blocks.sim import capture_profile as cp
 from afar_blocks.sim import gcs_check
-from afar_blocks.sim.vehicle import VehicleSim
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "ardupilot-sitl"
@@ -32,18 +29,6 @@ RUNS = (("gcs-guided-check", gcs_check.guided_check), ("fence", gcs_check.fence_
         ("gcs-failsafe", gcs_check.failsafe_check))
 SHOWN = ("HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS", "GPS_RAW_INT", "EKF_STATUS_REPORT",
          "VFR_HUD", "SYSTEM_TIME", "BATTERY_STATUS", "FENCE_STATUS", "POSITION_TARGET_GLOBAL_INT")
-
-
-def emulate(script, k: float):
-    clock = ScaledClock(k)
-    tapped = []
-    w0, c0 = time.monotonic(), time.process_time()
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1, disarm_delay=60.0) as v:  # see the tests
-        v.tap = lambda tb, m: tapped.append(cp.Record(v.clock_at_boot + tb, m, True))  # at the socket, as a tap
-        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=300)
-        v.tap = None
-    recs = sorted([r for r in recs if not r.from_vehicle] + tapped, key=lambda r: r.t)
-    return cp.profile(recs, t_boot0=v.clock_at_boot), res, time.monotonic() - w0, time.process_time() - c0
 
 
 def row(p: cp.Profile) -> dict:
@@ -60,7 +45,7 @@ def main(argv=None):
     out = {"speedup": args.speedup, "captures": {}}
     for name, script in RUNS:
         cap = cp.profile(cp.load_tlog(DATA / f"{name}.tlog"))
-        emu, res, wall, cpu = emulate(script, args.speedup)
+        emu, res, _, _, wall, cpu = gcs_check.run_on_emulator(script, args.speedup, home=HOME, seed=1)
         out["captures"][name] = {"sitl": row(cap), "emulator": row(emu), "emulator_wall_s": round(wall, 2),
                                  "emulator_cpu_s": round(cpu, 2), "passed": bool(res.get("passed"))}
     print(f"{'capture':18s} {'':9s} {'ready s':>8s} {'arm->38m':>9s} {'TO->38m':>8s} {'types':>6s} {'@4Hz':>5s}")

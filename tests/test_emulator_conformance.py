@@ -26,11 +26,9 @@ from pathlib import Path
 
 import pytest
 
-from afar_blocks.core.clock import ScaledClock
 from afar_blocks.core.mavlink_transport import mavlink2 as M
 from afar_blocks.sim import capture_profile as cp
 from afar_blocks.sim import gcs_check
-from afar_blocks.sim.vehicle import VehicleSim
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-sitl"
 if not DATA.is_dir():
@@ -54,22 +52,11 @@ def _capture(name):
 
 
 def _emulate(script):
-    """Run one of the ground-station scripts against the emulator at K x real time. What the vehicle sent is
-    taken where the captures took it, at the vehicle's socket (``VehicleSim.tap``, on the vehicle's clock), and
-    merged with what the script sent (stamped with the vehicle's time when it sent it): a script falling behind
-    on a loaded machine then changes nothing measured."""
-    clock = ScaledClock(K)
-    tapped = []
-    # DISARM_DELAY 60 s: at 10x, SITL's 10 s are one wall second, which a stalled script on a loaded machine
-    # can spend between its arming and its take-off (none of the captures waits that long: ~1 s)
-    with VehicleSim("tcp:127.0.0.1:0", clock=clock, home=HOME, seed=1, disarm_delay=60.0) as v:
-        v.tap = lambda tb, m: tapped.append(cp.Record(v.clock_at_boot + tb, m, True))
-        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, wall_limit_s=120)
-        st = v.stats()
-        assert st.get("internal_errors", 0) == 0
-        v.tap = None
-    recs = sorted([r for r in recs if not r.from_vehicle] + tapped, key=lambda r: r.t)
-    return cp.profile(recs, t_boot0=v.clock_at_boot), res, recs, v
+    """One of the ground-station scripts against the emulator at K x real time (gcs_check.run_on_emulator: the
+    vehicle's side tapped at its socket, as the captures were; DISARM_DELAY 60 s, see there)."""
+    prof, res, recs, v, _, _ = gcs_check.run_on_emulator(script, K, wall_limit_s=120, home=HOME, seed=1)
+    assert v.stats().get("internal_errors", 0) == 0
+    return prof, res, recs, v
 
 
 def _long_heartbeat_states(records):

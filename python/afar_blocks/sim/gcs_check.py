@@ -191,6 +191,30 @@ class Gcs:
         self.wait(lambda m: not self.armed, session_s, "DISARMED")
 
 
+def run_on_emulator(script, speedup: float = 10.0, *, wall_limit_s: float = 300.0, log=None, **vehicle_kw):
+    """Run ``script`` (one of the checks) against an in-process VehicleSim at ``speedup`` x real time.
+
+    What the vehicle sent is taken where the captures took SITL's, at its socket (``VehicleSim.tap``, on the
+    vehicle's clock, before a full socket buffer may drop what a lagging script does not read), and merged with what the script sent (stamped with the vehicle's time when sent): a script
+    falling behind on a loaded machine changes nothing measured. DISARM_DELAY defaults to 60 s here: SITL's 10 s
+    are one wall second at 10x, which a stalled script can spend between its arming and its take-off (the
+    captures' scripts took ~1 s). Returns (profile, result, records, vehicle, wall_s, cpu_s)."""
+    from ..core.clock import ScaledClock
+    from .capture_profile import profile
+    from .vehicle import VehicleSim
+    vehicle_kw.setdefault("disarm_delay", 60.0)
+    clock = ScaledClock(speedup)
+    tapped = []
+    w0, c0 = time.monotonic(), time.process_time()
+    with VehicleSim("tcp:127.0.0.1:0", clock=clock, **vehicle_kw) as v:
+        v.tap = lambda tb, m: tapped.append(Record(v.clock_at_boot + tb, m, True))
+        recs, res = script(v.address, now=lambda: v.clock_at_boot + v.t_boot, log=log, wall_limit_s=wall_limit_s)
+        v.tap = None
+    recs = sorted([r for r in recs if not r.from_vehicle] + tapped, key=lambda r: r.t)
+    return (profile(recs, t_boot0=v.clock_at_boot), res, recs, v, time.monotonic() - w0,
+            time.process_time() - c0)
+
+
 def _session(body, conn, now, log, wall_limit_s, boot_t):
     g = Gcs(conn, now, wall_limit_s, log, boot_t)
     res = {}

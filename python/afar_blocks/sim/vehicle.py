@@ -83,7 +83,8 @@ class VehicleSim(Copter):
         self._truth = None
         self.on_send = on_send
         self.capture = None  # offline use: a callable that receives every message the vehicle would send
-        self.tap = None      # a callable (t_boot, message) for every message sent on the socket
+        self.tap = None      # a callable (t_boot, message) for every message sent to the socket (tx_dropped: those
+        #                      a full socket buffer then dropped because the client did not read fast enough)
         self._stop = threading.Event()
         self._tr = None
         self._tr_gen = 0
@@ -309,6 +310,8 @@ class VehicleSim(Copter):
         except Exception:
             self.counters["tx_encode_errors"] += 1
             return
+        if self.tap is not None:  # what the vehicle sends, with its time (before a full socket buffer may drop it)
+            self.tap(self._tb, msg)
         try:
             if not self._tr.send(buf):
                 self.counters["tx_dropped"] += 1
@@ -317,8 +320,6 @@ class VehicleSim(Copter):
             self.counters["tx_dropped"] += 1
             return
         self.counters["tx_messages"] += 1
-        if self.tap is not None:  # every message that went on the wire, with its time: like a capture's tap
-            self.tap(self._tb, msg)
         cb = self.on_send
         if cb is not None:
             try:
