@@ -309,6 +309,7 @@ class CaptureReplay:
         self.speed = float(speed)
         self.received = []
         self.sent = 0
+        self.late = []  # (capture s, wall s late) of every packet: how far this process fell behind
         self.done = threading.Event()
         self._stop = threading.Event()
         self._parser = new_mavlink(0, 0)
@@ -323,6 +324,10 @@ class CaptureReplay:
 
     def messages(self, typ=None):
         return [(ts - self.t0, m) for ts, _b, m in self.packets if typ is None or m.get_type() == typ]
+
+    def stall_s(self, t0: float, t1: float) -> float:
+        """The longest the replay fell behind its schedule (wall s) for the packets of capture s t0..t1."""
+        return max((late for t, late in self.late if t0 <= t <= t1), default=0.0)
 
     def _drain(self, conn):
         while True:
@@ -355,6 +360,7 @@ class CaptureReplay:
                     self._drain(conn)
                     time.sleep(min(left, 0.005))
                 conn.sendall(raw)
+                self.late.append((ts - self.t0, time.monotonic() - due))
                 self.sent += 1
             self.done.set()
             while not self._stop.wait(0.02):

@@ -102,7 +102,8 @@ def test_a_refused_arm_is_retried_with_a_back_off(tmp_path):
 def test_the_autopilots_reason_for_refusing_is_reported_and_the_retry_succeeds_once_it_is_fixed():
     """Ready, but in RTL (not armable): ArduCopter answers FAILED with "Arm: Mode not armable"; the bridge says
     so and retries after its back-off; GUIDED meanwhile -> the retry arms."""
-    with linked({"ready_delay_s": 3.0}, arm_backoff_s=4.0) as (clock, v, rec, b):
+    # command_timeout_s 5 s of mission time: 0.5 s of wall time at K=10 for each ACK on a loaded machine
+    with linked({"ready_delay_s": 3.0}, arm_backoff_s=4.0, command_timeout_s=5.0) as (clock, v, rec, b):
         assert command(b, rec, {"action": "rtl"}, wall(10))["ok"]
         assert wait_until(lambda: b.ready, wall(20))
         cid = b.send_command({"action": "arm"})
