@@ -141,12 +141,17 @@ class RawPeer:
     autopilot that records everything the bridge sends), or a client of the emulator.
 
     As an autopilot (``autopilot=True``) it sends a HEARTBEAT (quadrotor, ArduPilot, GUIDED, armed) every
-    ``hb_period`` wall seconds from sysid 1/compid 1, answers every COMMAND_LONG with ACCEPTED and keeps every
+    ``hb_period`` wall seconds from sysid 1/compid 1, and at 20 Hz GLOBAL_POSITION_INT with, at 2 Hz, what
+    says "ready to arm" (GPS_RAW_INT 3D fix, EKF_STATUS_REPORT with an absolute position, SYS_STATUS with the
+    pre-arm bit healthy) unless ``ready=False``; answers every COMMAND_LONG with ACCEPTED (and, given
+    ``param_echo``, every PARAM_SET with the PARAM_VALUE it returns) and keeps every
     message it decodes in ``received`` (in arrival order) with the raw bytes in ``raw``."""
 
     def __init__(self, *, autopilot: bool = True, hb_period: float = 0.2, sysid: int = 1, compid: int = 1,
-                 connect: str | None = None):
+                 connect: str | None = None, ready: bool = True, param_echo=None):
         self.mav = new_mavlink(sysid, compid)
+        self.ready = ready
+        self.param_echo = param_echo  # (name, value) -> value: answer PARAM_SET with this PARAM_VALUE
         self.parser = new_mavlink(0, 0)
         self.autopilot = autopilot
         self.hb_period = hb_period
@@ -175,6 +180,7 @@ class RawPeer:
     def _run(self):
         next_hb = 0.0
         next_pos = 0.0
+        next_ready = 0.0
         t0 = time.monotonic()
         while not self._stop.is_set():
             if self.conn is None:
@@ -194,6 +200,15 @@ class RawPeer:
                 la, lo, alt = self.position
                 self.send(self.mav.global_position_int_encode(int((now - t0) * 1000), la, lo, alt + 100000, alt,
                                                               0, 0, 0, 0))
+            if self.autopilot and self.ready and now >= next_ready:
+                next_ready = now + 0.5
+                la, lo, alt = self.position
+                self.send(self.mav.gps_raw_int_encode(int(now * 1e6), M.GPS_FIX_TYPE_3D_FIX, la, lo, alt, 70, 120,
+                                                      0, 0, 12))
+                self.send(self.mav.ekf_status_report_encode(M.EKF_ATTITUDE | M.EKF_POS_HORIZ_ABS |
+                                                            M.EKF_PRED_POS_HORIZ_ABS, 0.1, 0.1, 0.1, 0.1, 0.1))
+                bits = M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_PREARM_CHECK
+                self.send(self.mav.sys_status_encode(bits, bits, bits, 200, 12600, 100, 90, 0, 0, 0, 0, 0, 0))
             while self.extra_out:
                 self.send_raw(self.extra_out.pop(0))
             r, _, _ = select.select([self.conn], [], [], 0.01)
@@ -209,6 +224,11 @@ class RawPeer:
                 for m in self.parser.parse_buffer(data) or []:
                     with self._lock:
                         self.received.append(m)
+                    if self.autopilot and self.param_echo is not None and m.get_type() == "PARAM_SET":
+                        name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else m.param_id
+                        self.send(self.mav.param_value_encode(m.param_id.encode() if isinstance(m.param_id, str)
+                                                              else m.param_id, self.param_echo(name, m.param_value),
+                                                              m.param_type, 1390, 65535))
                     if self.autopilot and m.get_type() == "COMMAND_LONG":
                         self.send(self.mav.command_ack_encode(m.command, M.MAV_RESULT_ACCEPTED, 0, 0,
                                                               m.get_srcSystem(), m.get_srcComponent()))
@@ -257,6 +277,252 @@ class RawPeer:
 
     def __enter__(self):
         return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class CaptureReplay:
+    """One side of a real MAVLink capture (``.tlog``: ArduCopter SITL in ../shared/data/ardupilot-sitl) served
+    as a TCP server on 127.0.0.1, each packet's bytes unchanged and at its recorded moment, ``speed`` times as
+    fast (the capture's own time_boot_ms stamps are untouched, so a bridge on ``clock="vehicle"`` follows the
+    replay at that speed). ``sysid``: whose packets are replayed (the autopilot's); ``t_end``: stop after this
+    many capture seconds. Whatever the client sends is read and kept (``received``) but not answered."""
+
+    def __init__(self, path, speed: float, *, sysid: int = 1, t_end: float | None = None):
+        from pymavlink import mavutil
+        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
+        self.packets = []  # (capture time s, raw bytes, message)
+        t0 = None
+        while True:
+            m = conn.recv_match()
+            if m is None:
+                break
+            if m.get_type() == "BAD_DATA" or m.get_srcSystem() != sysid:
+                continue
+            t0 = m._timestamp if t0 is None else t0
+            if t_end is not None and m._timestamp - t0 > t_end:
+                break
+            self.packets.append((m._timestamp, bytes(m.get_msgbuf()), m))
+        conn.close()
+        self.t0 = self.packets[0][0]
+        self.speed = float(speed)
+        self.received = []
+        self.sent = 0
+        self.late = []  # (capture s, wall s late) of every packet: how far this process fell behind
+        self.done = threading.Event()
+        self._stop = threading.Event()
+        self._parser = new_mavlink(0, 0)
+        self.lsock = socket.socket()
+        self.lsock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.lsock.bind(("127.0.0.1", 0))
+        self.lsock.listen(1)
+        self.address = f"tcp:127.0.0.1:{self.lsock.getsockname()[1]}"
+        self.wall0 = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def messages(self, typ=None):
+        return [(ts - self.t0, m) for ts, _b, m in self.packets if typ is None or m.get_type() == typ]
+
+    def stall_s(self, t0: float, t1: float) -> float:
+        """The longest the replay fell behind its schedule (wall s) for the packets of capture s t0..t1."""
+        return max((late for t, late in self.late if t0 <= t <= t1), default=0.0)
+
+    def _drain(self, conn):
+        while True:
+            r, _, _ = select.select([conn], [], [], 0)
+            if not r:
+                return
+            try:
+                data = conn.recv(65536)
+            except OSError:
+                return
+            if not data:
+                return
+            self.received += self._parser.parse_buffer(data) or []
+
+    def _run(self):
+        r, _, _ = select.select([self.lsock], [], [], 30)
+        if not r:
+            return
+        conn, _ = self.lsock.accept()
+        self.wall0 = time.monotonic()
+        try:
+            for ts, raw, _m in self.packets:
+                if self._stop.is_set():
+                    return
+                due = self.wall0 + (ts - self.t0) / self.speed
+                while True:
+                    left = due - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._drain(conn)
+                    time.sleep(min(left, 0.005))
+                conn.sendall(raw)
+                self.late.append((ts - self.t0, time.monotonic() - due))
+                self.sent += 1
+            self.done.set()
+            while not self._stop.wait(0.02):
+                self._drain(conn)
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(3)
+        self.lsock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class UdpRouter:
+    """A small mavlink-router: a TCP client of the vehicle (as mavlink-router's TcpEndpoint) and UDP endpoints,
+    every whole packet from one side forwarded to all the others. ``normal`` endpoints send to a port where a
+    client listens (the client uses ``udpin:``, as AERPAW exposes the vehicle to the companion); ``server``
+    endpoints bind a port and answer whoever sent last (the client uses ``udpout:``)."""
+
+    def __init__(self, vehicle: str):
+        spec = parse_connection(vehicle)
+        self.tcp = socket.create_connection((spec.host, spec.port), timeout=5)
+        self.tcp.setblocking(False)
+        self.ends = []  # [socket, destination or None, parser]
+        self.parsers = {self.tcp: new_mavlink(0, 0)}
+        self.forwarded = 0
+        self._stop = threading.Event()
+        self._thread = None
+
+    def add_normal(self) -> str:
+        """An endpoint that sends to a free port: returns the ``udpin:`` connection for its client."""
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+        probe.close()
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        self.ends.append([s, ("127.0.0.1", port)])
+        self.parsers[s] = new_mavlink(0, 0)
+        return f"udpin:127.0.0.1:{port}"
+
+    def add_server(self) -> str:
+        """An endpoint bound to a port: returns the ``udpout:`` connection for its client."""
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        s.setblocking(False)
+        self.ends.append([s, None])
+        self.parsers[s] = new_mavlink(0, 0)
+        return f"udpout:127.0.0.1:{s.getsockname()[1]}"
+
+    def start(self):
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _out(self, src, buf):
+        if src is not self.tcp:
+            try:
+                self.tcp.setblocking(True)
+                self.tcp.sendall(buf)
+            except OSError:
+                pass
+            finally:
+                self.tcp.setblocking(False)
+        for end in self.ends:
+            if end[0] is not src and end[1] is not None:
+                try:
+                    end[0].sendto(buf, end[1])
+                except OSError:
+                    pass
+        self.forwarded += 1
+
+    def _run(self):
+        socks = [self.tcp] + [e[0] for e in self.ends]
+        while not self._stop.is_set():
+            r, _, _ = select.select(socks, [], [], 0.05)
+            for s in r:
+                try:
+                    if s is self.tcp:
+                        data = s.recv(65536)
+                        if not data:
+                            return
+                    else:
+                        data, addr = s.recvfrom(65536)
+                        for end in self.ends:
+                            if end[0] is s and end[1] is None:
+                                end[1] = addr  # a server endpoint answers its client
+                except (BlockingIOError, OSError):
+                    continue
+                for m in self.parsers[s].parse_buffer(data) or []:
+                    if m.get_type() != "BAD_DATA":
+                        self._out(s, bytes(m.get_msgbuf()))
+
+    def close(self):
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2)
+        for s in [self.tcp] + [e[0] for e in self.ends]:
+            s.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class GroundStation:
+    """Another ground station on the link (system 255, component 190, MAV_TYPE_GCS): a 1 Hz heartbeat, and
+    requests of its own (a parameter read, a message interval) whose answers are addressed to it. Keeps what
+    it receives."""
+
+    def __init__(self, connection: str, sysid: int = 255, compid: int = 190):
+        from afar_blocks.core.mavlink_transport import open_transport
+        self.tr = open_transport(connection)
+        self.mav = new_mavlink(sysid, compid)
+        self.parser = new_mavlink(0, 0)
+        self.received = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def send(self, msg):
+        self.tr.send(pack(self.mav, msg))
+
+    def _run(self):
+        next_hb = next_req = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self.send(self.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
+            if now >= next_req:
+                next_req = now + 2.0
+                self.send(self.mav.param_request_read_encode(1, 1, b"FENCE_ENABLE", -1))
+                self.send(self.mav.command_long_encode(1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                       M.MAVLINK_MSG_ID_VFR_HUD, 500000, 0, 0, 0, 0, 0))
+            r, _, _ = select.select(self.tr.fds(), [], [], 0.02)
+            for fd in r:
+                data = self.tr.on_readable(fd)
+                if data:
+                    self.received += self.parser.parse_buffer(data) or []
+
+    def start(self):
+        self._thread.start()
+        return self
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        self.tr.close()
+
+    def __enter__(self):
+        return self.start()
 
     def __exit__(self, *exc):
         self.close()
