@@ -61,7 +61,7 @@ def fly(mission, *, t_max=800.0, dt=0.1, faults=None, seed=1):
             mission.on_status(x)
         for kind, msg in mission.tick(link.t):
             if kind == "command":
-                trace["commands"].append(msg)
+                trace["commands"].append({**msg, "t_sent": link.t})
                 link.send_command(msg)
             elif kind == "target":
                 trace["targets"].append(msg)
@@ -189,3 +189,37 @@ def test_config_overrides(tmp_path):
     (tmp_path / "bad.json").write_text("{nope")
     with pytest.raises(ValueError, match="bad.json"):
         config_from_file(tmp_path / "bad.json")
+
+
+def test_the_autopilots_own_rtl_is_never_fought():
+    """ArduPilot's fence breach or GCS failsafe switches GUIDED -> RTL by itself (the fence and gcs-failsafe SITL
+    captures). The mission must not ask for GUIDED again (that would undo the failsafe): it yields, sends no
+    more commands or targets, and the vehicle comes home and lands under the autopilot; the marks still come."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+    m = Mission(Scripted(), {"marks_s": [30.0, 600.0]})
+
+    def failsafe(link):  # another party (the autopilot itself, or the pilot) selects RTL, mode 6
+        link.vehicle.handle_message(mav.MAVLink_command_long_message(
+            1, 1, mav.MAV_CMD_DO_SET_MODE, 0, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0), src=(1, 1))
+
+    state = {"t_rtl": None}
+
+    def at_search(link):
+        state["t_rtl"] = link.t
+        failsafe(link)
+    # first reach the search, then the RTL: a fault callback fires once its time has come
+    link, veh, tr = fly(m, t_max=900.0, faults={120.0: at_search})
+    assert state["t_rtl"] is not None and m.phase == "done", m.phase
+    t_rtl = state["t_rtl"]
+    after = [c for c in tr["commands"] if c["t_sent"] > t_rtl]
+    takeover = [s for s in tr["status"] if s.get("event") == "takeover"]
+    assert takeover and takeover[0]["mode"] == "RTL"
+    t_take = takeover[0]["t"]
+    assert t_take - t_rtl < 2.0  # seen at the next telemetry (10 Hz) or heartbeat (1 Hz)
+    modes_after = {x.get("mode") for x in tr["tel"] if x["t"] > t_take + 1.0}
+    assert "GUIDED" not in modes_after, modes_after  # never taken back
+    assert not after, after  # no GUIDED, no RTL/LAND of ours: nothing at all
+    st = veh.state()
+    assert not st.armed and st.alt_m < 1.0  # landed and disarmed by the autopilot's RTL
+    assert distance_m(st.lat, st.lon, AFAR_FIELD.launch[0], AFAR_FIELD.launch[1]) < 10.0  # RTL: at home
+    assert len(m.marks_done) == 2  # both marks, the second answered early from what was measured

@@ -138,6 +138,7 @@ class MissionConfig:
 
 
 PHASES = ("preflight", "guided", "arm", "takeoff", "search", "return", "done")
+RETURN_MODES = ("RTL", "LAND", "SMART_RTL")  # the vehicle is coming back and down by itself
 
 
 class Mission:
@@ -177,6 +178,7 @@ class Mission:
         self._out = []
         self._started_search = False
         self._returned = False
+        self._yielded = None             # the mode the vehicle left GUIDED for (not asked by us), if it did
 
     # -- inputs ------------------------------------------------------------------------------------------------
     @property
@@ -302,9 +304,17 @@ class Mission:
             return
         if not self.link_up or self.tel is None:
             return
-        if self.tel.get("mode") != "GUIDED":
-            # The pilot or a failsafe took the vehicle out of GUIDED: ask for it back, carry on when it is.
-            self._command("guided")
+        mode = self.tel.get("mode")
+        if mode is not None and mode != "GUIDED":
+            # The autopilot's own fence or failsafe, or the pilot, took the vehicle out of GUIDED: never fight
+            # it (asking for GUIDED again would undo a fence breach's or a lost link's RTL). The search ends;
+            # the vehicle comes back under the autopilot's (or the pilot's) control, and the marks still come.
+            self._yielded = mode
+            self._emit("status", self._status("takeover", f"the vehicle left GUIDED for {mode} during the search: "
+                                                          "the mission yields to the autopilot (or the pilot) and "
+                                                          "sends no more commands", mode=mode))
+            self._log({"kind": "takeover", "t": self.t, "t_mission": self._tm(), "mode": mode})
+            self._set_phase("return")
             return
         if self.leg is None:
             if self.t < self._hold_until:
@@ -347,9 +357,12 @@ class Mission:
         if tel is not None and not tel.get("armed") and (not _finite(tel.get("alt_m")) or tel["alt_m"] < 1.0):
             self._set_phase("done")
             return
+        if self._yielded is not None:
+            return  # the autopilot or the pilot has the vehicle: wait for it to land, command nothing
         if self.link_up:
             want = "RTL" if self.cfg.end_action == "rtl" else "LAND"
-            if tel is None or tel.get("mode") != want:
+            # already coming back on the autopilot's own decision (a failsafe's LAND, say): leave it so
+            if tel is None or tel.get("mode") not in (want, *RETURN_MODES):
                 self._command(self.cfg.end_action)
 
     def _phase_done(self):
