@@ -155,7 +155,7 @@ def _monitor(d, ctx):
 def _bench(d, ctx):
     return ([ctx["py"], str(REPO / "apps" / "afar_bench"), "closed-loop", "--missions", "6", "--jobs", "2",
              "--strategies", "default", "-o", str(d / "bench.json")],
-            lambda: "Using backend" in _read(d / "stderr"))
+            lambda: "afar_bench: closed loop" in _read(d / "stderr"))
 
 
 def _check_bench(d, out, err, sig):

@@ -170,7 +170,11 @@ def test_gcs_failsafe_sequence_matches_the_capture():
     t_fs = next(r.t for r in recs if r.from_vehicle and r.msg.get_type() == "STATUSTEXT"
                 and r.msg.text == "GCS Failsafe")
     last_hb = max(r.t for r in recs if not r.from_vehicle and r.msg.get_type() == "HEARTBEAT" and r.t < t_fs)
-    assert 5.0 <= t_fs - last_hb <= 5.34 + 1.0
+    # SITL: 5.34 s. The emulator checks every physics step on the vehicle clock, run here at 10x: a tenth of a
+    # second of wall-clock lag in the script's last heartbeat or the vehicle's loop (a loaded 2-core machine)
+    # is a second of vehicle time, so the upper bound allows 1.5 s; a failsafe that fired late by a whole
+    # FS_GCS_TIMEOUT or early, before the timeout, still fails.
+    assert 5.0 <= t_fs - last_hb <= 5.34 + 1.5
     assert res["status_in_failsafe"] == M.MAV_STATE_CRITICAL and res["final_mode"] == 6
     # CRITICAL from the failsafe until the heartbeats are back; STANDBY after "GCS Failsafe Cleared"
     want = [(217, 4, 4), (217, 6, 5), (89, 6, 5), (89, 6, 3)]

@@ -8,6 +8,7 @@ single sample is lost, whether dropped by the ring (the receive chain too slow) 
 twin itself too slow), and if any reading is missing or mistimed. On a machine much busier than its 2 cores,
 this can fail: that is the outcome it measures (bench/bench_realtime.py runs the long version)."""
 import json
+import math
 import os
 import subprocess
 
@@ -23,7 +24,7 @@ FS = AFAR_PILOT.samp_rate
 # About a minute of wall time: take off to 20 m (the lowest allowed: the shortest climb and descent), 15 s of
 # search, a mark, land where it is.
 CONFIG = {"mission": {"marks_s": [15.0], "end_s": 18.0, "end_action": "land", "search_alt_m": 20.0},
-          "vehicle": {}}  # e.g. {"ready_s": 5.0} shortens a readiness delay of the emulator, if it has one
+          "vehicle": {"ready_delay_s": 0.0}}  # ready at once: the emulator's SITL-like 40-s boot is not the subject
 
 
 def _busy():
@@ -50,9 +51,14 @@ def test_a_wall_clock_mission_loses_no_sample(tmp_path, venv_python):
     assert (rt["overflows"], rt["lost_samples"], rt["late_samples"]) == (0, 0, 0), rt
     assert rt["sounder_gaps"] == 0 and rt["sounder_lost_samples"] == 0, rt
     assert not [r for r in read_jsonl(out / "mission.jsonl") if r.get("kind") == "overflow"]
-    # every PN period of what was delivered gave one reading (the last one or two may be in flight at the stop)
+    # every PN period of what was delivered gave one reading, but for what is still in flight at the stop: the
+    # ZMQ queue to the sounder's process (HWM messages of at most one RT_CHUNK work call each) and a period or
+    # two in GNU Radio's buffers and the sounder's window
+    from afar_blocks.apps.iq_mission import RT_CHUNK
+    from afar_blocks.apps.sounder_process import HWM
     periods = rt["delivered"] // L
-    assert periods - 3 <= s["stats"]["readings"] <= periods, (periods, s["stats"]["readings"])
+    in_flight = math.ceil(HWM * RT_CHUNK / L) + 3
+    assert periods - in_flight <= s["stats"]["readings"] <= periods, (periods, s["stats"]["readings"], in_flight)
     assert rt["delivered"] > 40 * FS  # the mission did run for most of a minute on the wall clock
     # no reading is stamped later than the time it came in (its window's middle is half a period before its
     # end, which must have arrived): a reading timed after a gap with the wrong time would show here

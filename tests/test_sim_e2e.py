@@ -22,7 +22,8 @@ BRISK = {"speed_up": 5.0, "speed_dn": 3.0, "land_speed": 1.0, "rtl_loit_time": 1
 
 
 def write_config(path, **mission):
-    cfg = {"mission": {"marks_s": [40.0, 90.0], **mission}, "vehicle": BRISK}
+    # ready at once: these tests are about the flight, not ArduCopter's 40-s boot (test_emulator_conformance)
+    cfg = {"mission": {"marks_s": [40.0, 90.0], **mission}, "vehicle": {**BRISK, "ready_delay_s": 0.0}}
     path.write_text(json.dumps(cfg))
     return path
 

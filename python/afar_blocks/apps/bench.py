@@ -427,6 +427,11 @@ def run_closed_loop(args) -> int:
     channel = _channel_arg(args)
     tasks = [(s, st, marks, channel) for s in seeds for st in strategies]
     progress = Progress(len(tasks), "missions", enabled=not args.quiet)
+    if not args.quiet:
+        where = f"dask at {args.scheduler or 'a local cluster'}" if args.backend == "dask" else \
+            f"{args.backend} x{args.jobs}"
+        print(f"afar_bench: closed loop, {len(seeds)} missions x {len(strategies)} strategies "
+              f"(seeds {seeds[0]}..{seeds[-1]}) on {where}", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     backend_info = {"backend": args.backend}
     if args.backend == "dask":

@@ -246,7 +246,7 @@ class IqMission(gr.top_block):
                  speedup: float = 0.0, resume: dict | None = None, resume_records=None,
                  events: queue.Queue | None = None, field=AFAR_FIELD, chunk: int = TWIN_CHUNK,
                  connect_timeout_s: float = 30.0, sounder_process: bool = True, realtime: bool = False,
-                 buffer_s: float = 0.25, target_system: int = 0, vehicle_safety: str | None = None):
+                 buffer_s: float = 1.0, target_system: int = 0, vehicle_safety: str | None = None):
         gr.top_block.__init__(self, "afar_sim_iq")
         from ..sim.vehicle import VehicleSim
         cfg = dict(config or {})

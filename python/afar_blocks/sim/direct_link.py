@@ -100,7 +100,8 @@ class DirectLink:
             self._tel.append(position_telemetry(m, m.time_boot_ms / 1000.0, armed=self._armed,
                                                 mode=MODE_NAMES.get(self._mode), gps_fix=self._fix,
                                                 satellites=self._sats, attitude=self._att,
-                                                battery_pct=self._battery))
+                                                battery_pct=self._battery,
+                                                ready=True))  # the boot is skipped here (skip_readiness)
         elif typ == "HEARTBEAT":
             mode = int(m.custom_mode)
             if mode != self._mode and mode == COPTER_MODES["GUIDED"] and self._speed is not None:
