@@ -138,8 +138,10 @@ def test_the_zmq_publisher_carried_the_mission(flown):
 def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
     cfg = write_config(tmp_path / "short.json", end_action="hold")
     out = tmp_path / "out"
+    # the link is lost for 4 s: long enough for the bridge to say so (3 s without a heartbeat), shorter than
+    # ArduPilot's own GCS failsafe (FS_GCS_TIMEOUT 5 s, set by the bridge), which would rightly send it home
     r = afar_sim(repo, venv_python, "--iq", "--seed", 11, "--config", cfg, "--out", out, "--zmq", "none",
-                 "--marks", "30,60", "--fault", "gps_dropout:6:10", "--fault", "link_down:20:5",
+                 "--marks", "30,60", "--fault", "gps_dropout:6:10", "--fault", "link_down:20:4",
                  "--fault", "interference:33:6:30", "--fault", "gap:43:0.2", "--fault", "gap:47:0.1")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
