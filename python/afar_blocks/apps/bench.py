@@ -628,6 +628,11 @@ def main(argv=None) -> int:
 
     # The run in a thread of its own, the main thread waiting for it or a stop signal: a signal is never raised
     # into joblib's (or the fork's) code. On a stop the workers are ended, and what was computed is dropped.
+    # joblib (and loky, which _end_workers needs) imported here, before the run's thread imports it too: a stop
+    # arriving while that thread is halfway through importing joblib would otherwise import it a second time
+    # from this thread (ImportError: partially initialized module)
+    import joblib  # noqa: F401
+    from joblib.externals.loky import reusable_executor  # noqa: F401
     with StopFlag(prog="afar_bench") as stop:
         th = threading.Thread(target=_work, name="afar-bench-run")
         th.start()

@@ -423,6 +423,7 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
     end_reason = "done"
     last_prog = 0.0
     next_truth = -math.inf
+    done_at = None
     try:
         while True:
             if stop.wait(0.25):
@@ -441,7 +442,13 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
                 pr.line(f"{PROG}: wrote {p}")
             m = tb.mission
             if m.done:
-                break
+                # the last status messages (the phase -> done, the marks) may still be on their way through the
+                # flowgraph's message queues: a second more of draining before the flowgraph is stopped
+                if done_at is None:
+                    done_at = time.monotonic()
+                elif time.monotonic() - done_at >= 1.0:
+                    break
+                continue
             now = tb.now()
             if m.t0 is not None and now - m.t0 > mcfg.end_time + 400.0:
                 end_reason = "timeout"
