@@ -52,12 +52,12 @@ def test_a_wall_clock_mission_loses_no_sample(tmp_path, venv_python):
     assert rt["sounder_gaps"] == 0 and rt["sounder_lost_samples"] == 0, rt
     assert not [r for r in read_jsonl(out / "mission.jsonl") if r.get("kind") == "overflow"]
     # every PN period of what was delivered gave one reading, but for what is still in flight at the stop: the
-    # ZMQ queue to the sounder's process (HWM messages of at most one RT_CHUNK work call each) and a period or
-    # two in GNU Radio's buffers and the sounder's window
+    # transport ring (buffer_s of samples), the ZMQ queue to the sounder's process (HWM messages of at most one
+    # RT_CHUNK work call each) and a period or two in GNU Radio's buffers and the sounder's window
     from afar_blocks.apps.iq_mission import RT_CHUNK
     from afar_blocks.apps.sounder_process import HWM
     periods = rt["delivered"] // L
-    in_flight = math.ceil(HWM * RT_CHUNK / L) + 3
+    in_flight = math.ceil((rt["buffer_s"] * FS + HWM * RT_CHUNK) / L) + 3
     assert periods - in_flight <= s["stats"]["readings"] <= periods, (periods, s["stats"]["readings"], in_flight)
     assert rt["delivered"] > 40 * FS  # the mission did run for most of a minute on the wall clock
     # no reading is stamped later than the time it came in (its window's middle is half a period before its
