@@ -5,6 +5,7 @@ fall behind. Target: zero samples lost over a whole 10-minute mission, also with
 box (the pilot absent for minutes: the sounder's slowest regime), each reading's time within one PN period.
 
     .venv/bin/python bench/bench_realtime.py [--out out/bench] [--minutes 10] [--scenario inside|far|both|none]
+                                             [--busy N] [--no-twin-speed]
 
 First the twin's IQ synthesis as the producer thread runs it (CPU time, against real time: 2 Msps).
 Per scenario: overflows, samples lost (dropped by the ring) and skipped (the twin itself late), readings against
@@ -21,7 +22,6 @@ import os
 import resource
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -90,6 +90,9 @@ def run_one(name, minutes, out_root):
          "latency_max_ms": 1e3 * rt.get("latency_max_s", float("nan")),
          "latency_min_ms": 1e3 * rt.get("latency_min_s", float("nan")),
          "late_readings_over_1p5_periods": rt.get("late_readings"),
+         "time_error_max_us": 1e6 * rt.get("time_error_max_s", float("nan")),
+         "time_errors_over_1us": rt.get("time_errors_over_1us"),
+         "readings_outside_their_segment": rt.get("readings_outside_their_segment"),
          "ring_capacity": rt.get("ring_capacity"), "ring_max_fill": rt.get("ring_max_fill"),
          "twin_thread_core_fraction": rt.get("twin_cpu_fraction"),
          "cpu_s_app_and_sounder": cpu, "cores_used": cpu / wall if wall > 0 else None,
@@ -135,33 +138,47 @@ def main(argv=None) -> int:
     p.add_argument("--minutes", type=float, default=10.0, help="search length of each mission (default 10)")
     p.add_argument("--scenario", choices=("inside", "far", "both", "none"), default="both",
                    help="which missions to fly ('none': only the twin's synthesis speed)")
+    p.add_argument("--busy", type=int, default=0, metavar="N",
+                   help="N busy processes (a Python loop each, at this process's priority) beside each mission: a "
+                        "realistic background load, e.g. 1 on a 2-core machine (default 0)")
+    p.add_argument("--no-twin-speed", action="store_true", help="skip the twin's synthesis measurement")
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     names = {"both": ["inside", "far"], "none": []}.get(a.scenario, [a.scenario])
     results = []
     print("bench_realtime: the twin's synthesis in the producer thread", flush=True)
-    twin = {f"chunk_{c}": twin_speed(chunk=c) for c in (65536, 16384)}
-    with tempfile.TemporaryDirectory(prefix="afar-rt-bench-") as tmp:
-        for n in names:
-            print(f"bench_realtime: {n}: a {a.minutes:g}-minute mission on the wall clock ...", flush=True)
-            r = run_one(n, a.minutes, Path(tmp))
-            results.append(r)
-            if "error" in r:
-                print(f"  {n}: {r['error']}")
-                continue
-            frac = r["delivered_samples"] / r["stream_samples"] if r["stream_samples"] else float("nan")
-            r["delivered_fraction"] = frac
-            print(f"  {n}: {r['mission_s']:.0f} s mission in {r['wall_s']:.0f} s wall; of the "
-                  f"{r['stream_samples'] / FS:.1f} s of samples a B210 would have made at "
-                  f"{r['real_time_baseline_msps']:.0f} Msps (the baseline: real time), {100 * frac:.3f} % reached "
-                  f"the sounder; {r['overflows']} overflows, "
-                  f"{r['lost_samples']} samples lost, {r['late_samples']} made late; readings {r['readings']} of "
-                  f"{r['periods_delivered']} periods; latency p50 {r['latency_p50_ms']:.0f} ms p99 "
-                  f"{r['latency_p99_ms']:.0f} ms max {r['latency_max_ms']:.0f} ms (min {r['latency_min_ms']:.0f} ms); "
-                  f"CPU {r['cores_used']:.2f} cores (twin thread {100 * (r['twin_thread_core_fraction'] or 0):.0f} %"
-                  f" of a core); load average {r['load_avg_mean']:.1f} (max {r['load_avg_max']:.1f}) on "
-                  f"{os.cpu_count()} cores; marks {r['marks']}", flush=True)
+    twin = {} if a.no_twin_speed else {f"chunk_{c}": twin_speed(chunk=c) for c in (65536, 16384)}
+    runs = out / "realtime_runs"  # each mission's log, readings and summary kept, to find where a loss came from
+    runs.mkdir(parents=True, exist_ok=True)
+    for n in names:
+        print(f"bench_realtime: {n}: a {a.minutes:g}-minute mission on the wall clock ...", flush=True)
+        busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.busy)]
+        try:
+            r = run_one(n, a.minutes, runs)
+        finally:
+            for b in busy:  # only the processes started here, by their own handle
+                b.kill()
+                b.wait()
+        r["busy_processes"] = a.busy
+        results.append(r)
+        if "error" in r:
+            print(f"  {n}: {r['error']}")
+            continue
+        frac = r["delivered_samples"] / r["stream_samples"] if r["stream_samples"] else float("nan")
+        r["delivered_fraction"] = frac
+        print(f"  {n}: {r['mission_s']:.0f} s mission in {r['wall_s']:.0f} s wall; of the "
+              f"{r['stream_samples'] / FS:.1f} s of samples a B210 would have made at "
+              f"{r['real_time_baseline_msps']:.0f} Msps (the baseline: real time), {100 * frac:.3f} % reached "
+              f"the sounder; {r['overflows']} overflows, "
+              f"{r['lost_samples']} samples lost, {r['late_samples']} made late; readings {r['readings']} of "
+              f"{r['periods_delivered']} periods; latency p50 {r['latency_p50_ms']:.0f} ms p99 "
+              f"{r['latency_p99_ms']:.0f} ms max {r['latency_max_ms']:.0f} ms (min {r['latency_min_ms']:.0f} ms); "
+              f"time error max {r['time_error_max_us']:.3f} us ({r['time_errors_over_1us']} over 1 us, "
+              f"{r['readings_outside_their_segment']} outside their segment); "
+              f"CPU {r['cores_used']:.2f} cores (twin thread {100 * (r['twin_thread_core_fraction'] or 0):.0f} %"
+              f" of a core); load average {r['load_avg_mean']:.1f} (max {r['load_avg_max']:.1f}) on "
+              f"{os.cpu_count()} cores ({a.busy} busy processes of the bench's own); marks {r['marks']}", flush=True)
     doc = {"bench": "realtime", "minutes": a.minutes, "commit": _git("rev-parse", "--short", "HEAD"),
            "branch": _git("rev-parse", "--abbrev-ref", "HEAD"), "cpu_count": os.cpu_count(),
            "unix_time": time.time(), "twin_synthesis": twin, "load_avg": os.getloadavg()[0],

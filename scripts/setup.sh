@@ -37,15 +37,23 @@ SYSPY=/usr/bin/python3
 
 if [ ! -x .venv/bin/python ] || ! .venv/bin/python -c "import gnuradio" 2>/dev/null; then
   rm -rf .venv
-  "$SYSPY" -m venv --system-site-packages .venv
+  # --without-pip: Debian's pip (python3-pip, seen through --system-site-packages) installs into the venv just the
+  # same; ensurepip's own copy of pip took 5..9 s of a fresh clone's set-up
+  "$SYSPY" -m venv --system-site-packages --without-pip .venv
 fi
 # The pinned wheels are kept in .venv/wheelhouse: the venv installs from there, and so do the CMake build
 # (`make build` passes it as AFAR_WHEELHOUSE) and the install tests, without the network.
 .venv/bin/python -m pip wheel -q --no-deps --no-build-isolation -w .venv/wheelhouse -r requirements.txt
-.venv/bin/python -m pip install -q --no-deps --no-index --find-links .venv/wheelhouse -r requirements.txt
+# --no-compile, then byte-compile only the modules the package imports: pip compiling all of pymavlink's 43 MB of
+# dialects took 10..11 s; the others compile when first imported
+.venv/bin/python -m pip install -q --no-deps --no-index --no-compile --find-links .venv/wheelhouse -r requirements.txt
 
 # The package is used from the source tree: a .pth file puts python/ on the path of the venv.
 site=$(.venv/bin/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+mav="$site/pymavlink"
+.venv/bin/python -m compileall -q -l "$mav" "$mav/dialects" "$mav/dialects/v20/__init__.py" \
+  "$mav/dialects/v20/ardupilotmega.py" "$mav/dialects/v20/common.py" "$mav/dialects/v10/__init__.py" \
+  "$mav/dialects/v10/ardupilotmega.py" "$site/sigmf" "$site/fastcrc" "$site/defusedxml" >/dev/null
 echo "$here/python" > "$site/gr_afar_dev.pth"
 
 # Every app gets a wrapper in .venv/bin that runs it with the venv's interpreter.

@@ -373,9 +373,12 @@ class IqMission(gr.top_block):
         self.latencies = []   # (t of the reading, latency s)
         self.overflow_log = []
 
+        self.stream_epoch = None  # the mission time of the stream's first sample (the producer's own timestamp)
+
         def epoch():  # the stream starts now, on the mission clock: the twin's first sample is this instant
             t = self.clock.now()
             self.twin.set_time(t)
+            self.stream_epoch = t
             return t
         self.source = realtime_source(samp_rate=SAMP_RATE, generator=self.twin.generate, skip=self.twin.skip,
                                       epoch=epoch, buffer_s=self.buffer_s, chunk=RT_CHUNK, print_overflows=True,
@@ -415,10 +418,39 @@ class IqMission(gr.top_block):
             out.update(latency_p50_s=float(np.percentile(lat, 50)), latency_p99_s=float(np.percentile(lat, 99)),
                        latency_max_s=float(lat.max()), latency_min_s=float(lat.min()),
                        late_readings=int(np.sum(lat > 1.5 * period)))
+        out.update(self._time_errors(np.array([x[0] for x in list(self.latencies)], float), period))
         if hasattr(self.sounder, "overflows"):
             out["sounder_gaps"] = int(self.sounder.overflows())
             out["sounder_lost_samples"] = int(self.sounder.lost_samples())
         return out
+
+    def _time_errors(self, t, period) -> dict:
+        """Each reading's time against its true time, from the producer's own timestamps: the sounder cuts the
+        stream into whole PN periods from its first sample and from the first sample after each gap (the rx_time
+        tags), and stamps a reading with its window's middle, so a rightly timed reading lies on the grid
+        t_segment + (j + 1/2) L / fs, j >= 0, of the segment it falls in, its window wholly inside it; the
+        segments' starts are the stream's epoch and each gap's resume time as the producer made them (not as the
+        sounder read them). A reading timed by its sample count alone across a gap, or with a wrong tag, lands
+        off that grid (by the samples lost modulo a period) or its window across a segment's edge. Returns the
+        largest |error| (s), how many readings were off the grid by more than 1 us (a sample is 0.5 us) and how
+        many had a window outside their segment."""
+        import numpy as np
+        if self.stream_epoch is None or not t.size:
+            return {}
+        starts = np.array(sorted([self.stream_epoch] + [g["t_resume"] for g in list(self.overflow_log)]), float)
+        seg = np.searchsorted(starts, t, side="right") - 1
+        ok = seg >= 0
+        err = np.full(t.shape, np.inf)
+        s0 = starts[np.maximum(seg, 0)]
+        j = np.round((t - s0) / period - 0.5)
+        err[ok] = (t - (s0 + (j + 0.5) * period))[ok]
+        # the window [s0 + j L/fs, s0 + (j + 1) L/fs) must lie inside its segment: after its start, before the
+        # next gap (a reading stamped a period or more off, into another segment's samples, is counted here)
+        nxt = np.append(starts[1:], np.inf)[np.maximum(seg, 0)]
+        outside = ~ok | (j < 0) | (s0 + (j + 1) * period > nxt + 1e-6)
+        a = np.abs(err)
+        return {"time_error_max_s": float(a.max()), "time_errors_over_1us": int(np.sum(a > 1e-6)),
+                "readings_outside_their_segment": int(np.sum(outside)), "stream_epoch": self.stream_epoch}
 
     # -- an external autopilot ------------------------------------------------------------------------------
     def _sync_external(self, timeout_s, resume):

@@ -438,7 +438,9 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
                 except queue.Empty:
                     break
                 pr.event(kind, msg)
-            for p in rec.draw_pending(plot_map):
+            # on the wall clock the mark's pictures wait for the end (rec.finish draws them): matplotlib holds
+            # Python's GIL for a second or two, which the twin's producer thread needs to keep real time
+            for p in ([] if args.realtime else rec.draw_pending(plot_map)):
                 pr.line(f"{PROG}: wrote {p}")
             m = tb.mission
             if m.done:
@@ -513,8 +515,11 @@ def _print_summary(pr, res, st):
     if rt:
         lat = (f"; reading latency p50 {rt['latency_p50_s'] * 1e3:.0f} ms, p99 {rt['latency_p99_s'] * 1e3:.0f} ms, "
                f"max {rt['latency_max_s'] * 1e3:.0f} ms" if rt.get("readings_timed") else "")
+        terr = (f"; reading times off their true times by at most {rt['time_error_max_s'] * 1e6:.2f} us "
+                f"({rt['readings_outside_their_segment']} outside their segment)"
+                if rt.get("time_error_max_s") is not None else "")
         lines.append(f"  real time: {rt['overflows']} overflows, {rt['lost_samples']} samples lost, "
-                     f"{rt['late_samples']} the twin made late{lat}; the twin's thread used "
+                     f"{rt['late_samples']} the twin made late{lat}{terr}; the twin's thread used "
                      f"{100 * (rt.get('twin_cpu_fraction') or 0):.0f} % of a core")
     lines.append(f"  {'mark':>6s} {'t_mission':>9s} {'lat':>11s} {'lon':>12s} {'sigma_m':>8s} {'error_m':>8s}")
     for m in res.get("marks", []):

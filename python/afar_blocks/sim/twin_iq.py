@@ -41,9 +41,26 @@ def _geom(phase0: float, step: float, n: int) -> np.ndarray:
     """exp(1j * (phase0 + k * step)), k < n, as an outer product of two short exponentials."""
     b = int(math.isqrt(max(n - 1, 0))) + 1
     a = (n + b - 1) // b
-    hi = np.exp(1j * (phase0 + step * b * np.arange(a)))
-    lo = np.exp(1j * step * np.arange(b))
-    return np.multiply.outer(hi, lo).ravel()[:n].astype(np.complex64)
+    # the phases in float64 (no drift over a long chunk), the product in complex64 (relative error ~1e-7)
+    hi = np.exp(1j * (phase0 + step * b * np.arange(a))).astype(np.complex64)
+    lo = np.exp(1j * step * np.arange(b)).astype(np.complex64)
+    return np.multiply.outer(hi, lo).ravel()[:n]
+
+
+def _geom_rows(phase0: np.ndarray, step: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """exp(1j * (phase0[j] + i * step[j])) for i < k[j], row after row, concatenated (complex64): the outer
+    product of two short exponentials per row, as :func:`_geom`, for all rows in a few array operations."""
+    kmax = int(k.max()) if k.size else 0
+    if kmax <= 0:
+        return np.empty(0, np.complex64)
+    b = int(math.isqrt(max(kmax - 1, 0))) + 1
+    a = (kmax + b - 1) // b
+    hi = np.exp(1j * (phase0[:, None] + (step * b)[:, None] * np.arange(a)[None, :])).astype(np.complex64)
+    lo = np.exp(1j * step[:, None] * np.arange(b)[None, :]).astype(np.complex64)
+    g = (hi[:, :, None] * lo[:, None, :]).reshape(len(k), a * b)
+    if np.all(k == a * b):
+        return g.ravel()
+    return g[np.arange(a * b)[None, :] < k[:, None]]
 
 
 class IqTwin:
@@ -246,32 +263,45 @@ class IqTwin:
         # Per knot interval (KNOT samples, 2 ms): the pilot delayed by tau, at its amplitude, on its carrier.
         # Delay and amplitude are taken constant over an interval (their midpoint values): in 2 ms the code
         # phase moves by less than 0.01 sample (2 ppm of clock, 5 m/s) and the amplitude by far less than 0.01
-        # dB, so the delayed pilot is two contiguous slices of the period (no per-sample gather) and the carrier
-        # a short geometric series, piecewise constant in frequency, integrated.
-        sig = np.empty(m, np.complex64)
-        ph = self.phase
-        P2, L = self.pilot2, self.L
-        for j in range(nk - 1):
-            lo, hi = int(round(j * step)), min(m, int(round((j + 1) * step)))
-            if hi <= lo:
-                continue
-            k = hi - lo
-            x0 = (v0 + lo) - 0.5 * (tau[j] + tau[j + 1])
-            i0 = math.floor(x0)
-            mu = np.float32(x0 - i0)
-            s0 = i0 % L
-            gain = np.float32(10.0 ** (0.5 * (amp_db[j] + amp_db[j + 1]) / 20.0))
-            w = 2 * math.pi * 0.5 * (freq[j] + freq[j + 1]) / self.fs
-            seg = P2[s0:s0 + k] * (gain * (1 - mu)) + P2[s0 + 1:s0 + 1 + k] * (gain * mu)
-            sig[lo:hi] = seg * _geom(ph, w, k)
-            ph = (ph + w * k) % (2 * math.pi)
-        self.phase = ph
-        # the fast fading (dB per PN period -> amplitude, float32 exp: 1e-7 relative error)
-        sig *= per_sample(np.exp(fade.astype(np.float32) * np.float32(math.log(10.0) / 20.0)))
+        # dB, so the delayed pilot is the period at a constant fractional delay per interval (linear interpolation)
+        # and the carrier a short geometric series, piecewise constant in frequency, integrated.
+        # All the intervals at once (a few array operations per chunk, not a few per interval: each releases
+        # and retakes Python's GIL, and a thread that retakes it while another runs Python code waits up to
+        # the switch interval, which starved the wall-clock producer while the map refitted).
+        L = self.L
+        jj = np.arange(nk - 1)
+        lo = np.minimum(np.round(jj * step), m).astype(np.int64)
+        hi = np.minimum(np.round((jj + 1) * step), m).astype(np.int64)
+        k = np.maximum(hi - lo, 0)
+        x0 = (v0 + lo) - 0.5 * (tau[:-1] + tau[1:])
+        i0 = np.floor(x0)
+        mu = x0 - i0
+        s0 = i0.astype(np.int64) % L
+        gain = 10.0 ** (0.5 * (amp_db[:-1] + amp_db[1:]) / 20.0)
+        w = 2 * math.pi * 0.5 * (freq[:-1] + freq[1:]) / self.fs
+        ph_k = (self.phase + np.concatenate(([0.0], np.cumsum(w * k)[:-1]))) % (2 * math.pi)
+        # per sample, by repeating each interval's values over its samples: the index of the delayed pilot's
+        # sample (the interval's start in the period, plus the place in the interval) and the two weights
+        idx = np.repeat((s0 - lo).astype(np.int32), k)
+        idx += np.arange(m, dtype=np.int32)
+        P2 = self.pilot2
+        env = P2.take(idx)
+        env *= np.repeat((gain * (1 - mu)).astype(np.float32), k)   # the pilot (real), delayed and scaled
+        idx += 1
+        env += P2.take(idx) * np.repeat((gain * mu).astype(np.float32), k)
+        sig = _geom_rows(ph_k, w, k)                                  # on its carrier
+        sig *= env
+        self.phase = float((ph_k[-1] + w[-1] * k[-1]) % (2 * math.pi))
+        # the fast fading (dB per PN period -> amplitude, float32 exp: 1e-7 relative error), period by period
+        fa = np.exp(fade.astype(np.float32) * np.float32(math.log(10.0) / 20.0))
+        for a0, c, f in zip(edges, counts, fa):
+            if c:
+                sig[a0:a0 + c] *= f
         # noise, interference, clipper, offset
         s = np.float32(self.sigma / math.sqrt(2))
-        noise = self.rng.standard_normal(2 * m, dtype=np.float32).view(np.complex64) * s
-        y = sig + noise
+        y = self.rng.standard_normal(2 * m, dtype=np.float32).view(np.complex64)
+        y *= s
+        y += sig
         # interference: random episodes (one INR per PN period, the reading twin's process) and bursts
         inr_p = self._inr_db(pers)
         lin = np.zeros(m)
@@ -290,8 +320,9 @@ class IqTwin:
             wi *= (self.sigma * np.sqrt(lin / 2)).astype(np.float32)
             y += oaconvolve(wi, self._band_taps, mode="same").astype(np.complex64)
         if self.clip > 0:
-            yr = y.view(np.float32)
-            np.clip(yr, -self.clip, self.clip, out=yr)
+            yr = y.view(np.float32)  # minimum/maximum: 5x faster than np.clip here (numpy 1.24), same result
+            np.minimum(yr, np.float32(self.clip), out=yr)
+            np.maximum(yr, np.float32(-self.clip), out=yr)
         if self.gain != 1.0:
             y *= np.float32(self.gain)
         return y
