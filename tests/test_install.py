@@ -5,7 +5,7 @@
   sigmf, defusedxml) land under the prefix, and Debian's numpy is the one imported;
 - every installed app starts; GRC's Platform loads the installed blocks;
 - `grcc` compiles every installed example; the generated scripts keep the rover's coordinates to all their digits;
-- the generated scripts of the hardware-free flowgraphs run (the two replays here, the mission in
+- the generated scripts of the hardware-free flowgraphs run (the two replays and the real-time one here, the mission in
   tests/test_sim_grc.py), and a replay run before its recording is filled in says so in one line and writes
   nothing."""
 import json
@@ -146,6 +146,25 @@ def test_generated_replay_runs_with_the_system_interpreter(generated, installed,
     # one item per whole PN period: 0.5 s at 2 MS/s = 15.26 periods of 65520 samples
     assert power.size == quality.size == int(0.5 * FS) // PERIOD
     assert np.all(quality[2:] > 65)  # locked on a 10 dB pilot: near AERPAW's clean 72 dB
+
+
+def test_generated_realtime_replay_runs_and_reports_its_losses(generated, installed, tmp_path):
+    """grc/afar_realtime_replay.grc: the AFAR Real-Time Source (the pilot made on the wall clock, dropped when not
+    taken) through the sounder for 2 s of samples, then the source's counters printed by the flowgraph's snippet.
+    No count of losses is asserted (that is a real-time outcome of the machine: tests/test_realtime_mission.py),
+    only that the chain ran, read the pilot and said what it lost."""
+    r = run([SYSPY, generated / "afar_realtime_replay_fg.py", "--duration", 2, "--ecn0-db", 10, "--out-prefix",
+             tmp_path / "out"], installed, tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = re.search(r"afar_realtime_replay: (\d+) overflows, (\d+) samples lost, (\d+) made late, (\d+) delivered",
+                  r.stdout)
+    assert m, r.stdout[-2000:]
+    power = np.fromfile(tmp_path / "out_power_db.f32", np.float32)
+    quality = np.fromfile(tmp_path / "out_quality_db.f32", np.float32)
+    # the head block passes exactly 2 s = 61.05 periods; a gap (an overflow) cuts the period it falls in
+    assert 0 < power.size == quality.size <= int(2 * FS) // PERIOD
+    # Ec/N0 +10 dB: locked within a few periods, then near AERPAW's clean 72 dB (noise alone gives ~44 +- 8)
+    assert np.nanmedian(quality) > 65, quality
 
 
 @pytest.mark.parametrize("fg_id,label", [("afar_replay_fg", "Recording (.sigmf-meta)"),
