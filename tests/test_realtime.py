@@ -255,3 +255,28 @@ def test_generators_file_and_pilot(tmp_path):
     s = s_unit * p.amp ** 2
     assert s == pytest.approx(1 / AFAR_PILOT.samples_per_chip, rel=1e-3)  # (the filter start-up aside)
     assert np.mean(np.abs(x) ** 2) == pytest.approx(1 + s, rel=0.01)
+
+
+def test_mission_time_check_finds_a_reading_timed_by_its_count_across_a_gap():
+    """IqMission's check of each reading's time against the producer's own sample times (afar_sim --iq --realtime
+    reports it): readings on the grid of their segment pass; one stamped by its sample count alone after a gap
+    (early by the samples lost) is off the grid, and one whose window runs into the next segment is outside it."""
+    from types import SimpleNamespace
+
+    from afar_blocks.apps.iq_mission import IqMission
+    fs, L = AFAR_PILOT.samp_rate, AFAR_PILOT.period_samples
+    period = L / fs
+    epoch, lost = 10.0, 12345  # a gap after 5 periods and 40000 samples: the period it cuts gives no reading
+    resume = epoch + (5 * L + 40000 + lost) / fs
+    m = SimpleNamespace(stream_epoch=epoch, overflow_log=[{"t_resume": resume}])
+    good = [epoch + (j + 0.5) * period for j in range(5)] + [resume + (j + 0.5) * period for j in range(4)]
+    r = IqMission._time_errors(m, np.array(good), period)
+    assert r["time_error_max_s"] < 1e-9 and r["time_errors_over_1us"] == 0
+    assert r["readings_outside_their_segment"] == 0
+    # timed by the count of samples delivered (the lost ones forgotten): 12345 samples = 6.2 ms early
+    by_count = epoch + (5 * L + 40000 + (1 + 0.5) * L) / fs
+    r = IqMission._time_errors(m, np.array(good + [by_count]), period)
+    assert r["time_errors_over_1us"] == 1 and r["time_error_max_s"] > 1e-3
+    # a reading of the period the gap cut (its middle before the gap, its end past it): outside its segment
+    r = IqMission._time_errors(m, np.array(good + [epoch + 5.5 * period]), period)
+    assert r["readings_outside_their_segment"] == 1

@@ -63,4 +63,8 @@ def test_a_wall_clock_mission_loses_no_sample(tmp_path, venv_python):
     # no reading is stamped later than the time it came in (its window's middle is half a period before its
     # end, which must have arrived): a reading timed after a gap with the wrong time would show here
     assert rt["latency_min_s"] >= L / 2 / FS - 1e-3, rt
+    # and each reading's time is its true time, from the producer's own sample times: the middle of a whole
+    # period of the stream, to a microsecond (half a sample is 0.25 us; float64 at ~100 s resolves 1e-14 s)
+    assert rt["time_errors_over_1us"] == 0 and rt["readings_outside_their_segment"] == 0, rt
+    assert rt["time_error_max_s"] < 1e-6, rt
     assert "real time: 0 overflows, 0 samples lost, 0 the twin made late" in res.stdout
