@@ -9,7 +9,7 @@ cd "$here"
 DEBS=(gnuradio gnuradio-dev cmake g++ make pkg-config
       python3-venv python3-pip python3-numpy python3-scipy python3-sklearn python3-zmq python3-matplotlib
       python3-pytest python3-pytest-timeout python3-hypothesis python3-joblib python3-jsonschema python3-lxml
-      python3-psutil
+      python3-psutil python3-pyfftw  # pyfftw: FFTW for the sounder (core/fftplan.py; pocketfft without it)
       python3-distributed python3-dask)  # afar_bench closed-loop --backend dask (Debian's: numpy stays Debian's)
 # gnuradio-companion's GUI (Gtk 3 and Pango through gi, which Debian's gnuradio only recommends), and Xvfb for the
 # tests that open it (tests/test_grc_gui.py)

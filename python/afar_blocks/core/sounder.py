@@ -84,6 +84,7 @@ import math
 import numpy as np
 import scipy.fft as sfft
 
+from .fftplan import Plan
 from .messages import KEYS
 from .waveform import AFAR_PILOT, PilotSpec
 
@@ -212,9 +213,14 @@ class PnSounder:
         self._pgram: dict = {}
         self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
         self._blk = L // nb
-        self._buf = np.empty(L, np.complex64)  # scratch for one window
+        # planned transforms over buffers of their own (core.fftplan: FFTW when installed): the tracking step's
+        # window (its input buffer is the step's scratch), the search's window, the search's batched inverse
+        self._fft_trk = Plan(L)
+        self._buf = self._fft_trk.inp  # scratch for one window
+        self._fft_acq = Plan(L)
+        self._ifft_acq = Plan((self._CHUNK, self.M), inverse=True, inplace=True)
         # search scratch, reused (fresh megabyte arrays per call cost as much as the transforms on a busy machine)
-        self._bbuf = np.empty((self._CHUNK, self.M), np.complex64)
+        self._bbuf = self._ifft_acq.inp
         self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._xc_half = self.bh + self.max_bin + 2
@@ -489,7 +495,7 @@ class PnSounder:
         cfo = cfo_pred + nu
         # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
         np.multiply(x, _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), out=xq)
-        X = sfft.fft(xq, workers=1)
+        X = self._fft_trk()  # of xq (the plan's input buffer)
         R = X[self.band_idx].astype(np.complex128) * self.Qc_band
         return self._measure(R, delay_pred, radius, good, cfo)
 
@@ -555,7 +561,8 @@ class PnSounder:
         """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid): (p, scale), p the H x M
         |r|^2 (float32, a view of a buffer reused by the next call), scale per row 1 / the mean over the lags,
         from Parseval (sum over the lags of |r|^2 = sum over the band of |X Q*|^2 / M), so that each row costs
-        one in-place M-point inverse FFT and one pass for |r|^2."""
+        one in-place M-point inverse FFT (unnormalised: the mean is then the band energy itself) and one pass
+        for |r|^2."""
         W, M, bh = self.W, self.M, self.bh
         H = hi - lo + 1
         a = self._xc_half + self.band_f[0] + lo
@@ -564,7 +571,7 @@ class PnSounder:
                                                writeable=False)
         ax2 = Xs.real ** 2 + Xs.imag ** 2
         energy = np.correlate(ax2, self._Q2_band, "valid")  # sum over the band of |X Q*|^2, per row
-        scale = (float(M) * M) / np.maximum(energy.astype(np.float64), 1e-30)
+        scale = 1.0 / np.maximum(energy.astype(np.float64), 1e-30)
         if self._pbuf.shape[0] < H:
             self._pbuf = np.empty((H, M), np.float32)
         out = self._pbuf[:H]
@@ -576,7 +583,7 @@ class PnSounder:
             Bv[:, bh + 1:M - bh] = 0
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
-            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)  # in place in the buffer
+            F = self._ifft_acq.rows(n)()  # in place in the buffer
             p = out[s:s + n]
             np.multiply(F.real, F.real, out=p)
             np.multiply(F.imag, F.imag, out=tmp[:n])
@@ -628,7 +635,8 @@ class PnSounder:
 
     def _acquire(self, x: np.ndarray, good: float) -> dict:
         # candidates of the previous window, verified on this one
-        X = sfft.fft(x, workers=1)
+        np.copyto(self._fft_acq.inp, x)
+        X = self._fft_acq()  # valid until the next window's search (the tracking step has its own buffers)
         Xc = self._centred(X)
         pending, self._pending = self._pending, []
         for cfo, tau in pending:
