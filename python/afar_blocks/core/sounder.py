@@ -140,7 +140,8 @@ class PnSounder:
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 16, acq_start_bins_per_period: int = 160, acq_start_sweeps: int = 2,
+                 acq_bins_per_period: int = 16, acq_start_windows: int = 6, strong_band_bins: int = 128,
+                 strong_threshold_scan_db: float = 13.5,
                  max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
@@ -148,9 +149,10 @@ class PnSounder:
             raise ValueError(f"max_cfo_hz must be in [0, samp_rate/4), got {max_cfo_hz}")
         if not 0 <= max_bad_fraction < 0.5:
             raise ValueError(f"max_bad_fraction must be in [0, 0.5), got {max_bad_fraction}")
-        if acq_bins_per_period < 1 or acq_start_bins_per_period < 1 or acq_start_sweeps < 0 or max_misses < 0:
-            raise ValueError("acq_bins_per_period and acq_start_bins_per_period must be >= 1, "
-                             "acq_start_sweeps and max_misses >= 0")
+        if acq_bins_per_period < 1 or acq_start_windows < 0 or max_misses < 0:
+            raise ValueError("acq_bins_per_period must be >= 1, acq_start_windows and max_misses >= 0")
+        if not 16 <= strong_band_bins <= 2048:
+            raise ValueError(f"strong_band_bins must be in [16, 2048], got {strong_band_bins}")
         self.spec = spec
         self.rx_gain_db = float(rx_gain_db)
         self.max_cfo_hz = float(max_cfo_hz)
@@ -164,8 +166,8 @@ class PnSounder:
         self.strong_threshold_db = float(strong_threshold_db)
         self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
-        self.acq_start_bins_per_period = int(acq_start_bins_per_period)
-        self.acq_start_sweeps = int(acq_start_sweeps)
+        self._start_windows = int(acq_start_windows)
+        self.strong_scan_threshold = 10.0 ** (strong_threshold_scan_db / 10.0)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
         self.track_radius = 2.0  # samples: how far the code phase may stray from its prediction while tracking
@@ -224,6 +226,15 @@ class PnSounder:
         self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._xc_half = self.bh + self.max_bin + 2
+        # the start-up's strong-pilot scan: the whole carrier range at once, on the centre of the band only
+        hs = min(int(strong_band_bins) // 2, bh)
+        self._s_half = hs
+        self._s_M = 2 * (2 * hs)  # lags at twice the rate the sub-band needs (a grid loss of <= 0.9 dB)
+        qs = self.Qc_band[bh - hs:bh + hs]  # bins -hs..hs-1
+        self._s_Q = qs.astype(np.complex64)
+        self._s_Q2 = (np.abs(qs) ** 2).astype(np.float32)
+        self._s_H = 2 * self.max_bin + 1
+        self._s_ifft = None  # made on first use (1.6 MB)
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -241,6 +252,7 @@ class PnSounder:
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
         self._acq_windows = 0  # windows searched since the reset
+        self._steady = False  # the steady search has begun (its sweep restarted from the centre)
         self._acq_h = 0  # hypotheses per window of the current queue
         self._pending: list[tuple[float, float]] = []
         self.periods = 0
@@ -274,10 +286,10 @@ class PnSounder:
 
     @property
     def acq_start_windows(self) -> int:
-        """Windows of the start-up search after a reset, before any lock: ``acq_start_sweeps`` sweeps of
-        ``acq_start_bins_per_period`` hypotheses per window (a pilot present from the start is found within
-        one such sweep, 5 windows by default), at about 3x the cost of a window of the steady search."""
-        return self.acq_start_sweeps * len(self._subranges(self.acq_start_bins_per_period))
+        """Windows of the start-up search after a reset, before any lock: each adds to the steady search a scan
+        of the whole carrier range for a strong pilot (see _strong_scan), so that a pilot present from the start
+        at Ec/N0 >= about -3 dB is found on the first window wherever its carrier is."""
+        return self._start_windows
 
     def shift(self, samples: float) -> None:
         """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
@@ -603,6 +615,57 @@ class PnSounder:
         K = self._xc_half
         return np.concatenate((X[self.L - K:], X[:K + 1]))
 
+    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float) -> dict | None:
+        """The start-up's scan for a strong pilot: every carrier hypothesis of +-max_cfo_hz (789 bins) at once,
+        each on the centre of the band only (``strong_band_bins``, 128: +-2 kHz of the +-124 kHz; its share of
+        the matched filter's energy is 2 x 64/4095 x 0.5 x (1 + 1) ~ 1/32, i.e. 15 dB less than the full band)
+        with lags every L/256 samples (the sub-band's correlation peak is L/128 wide). The cells cost 1/32 of
+        the full-band ones: the whole range costs about as much as 16 full-band hypotheses. A pilot present
+        from the start at post-correlation SNR 36 dB (Ec/N0 0 dB) peaks there at ~20 dB over the mean, less
+        the carrier and lag grid losses (<= 3.9 and 0.9 dB); noise, over ~1e5 independent cells, passes the
+        13.5 dB threshold about once in 5e4 windows, and a peak that passes is refined on the full band (3
+        carrier bins, all lags) and by a tracking step before it is believed (the strong threshold, 15 dB)."""
+        hs, Ms, D = self._s_half, self._s_M, self.max_bin
+        H = self._s_H
+        if self._s_ifft is None:
+            self._s_ifft = Plan((H, Ms), inverse=True, inplace=True)
+            self._s_p = np.empty((H, Ms), np.float32)
+            self._s_t = np.empty((H, Ms), np.float32)
+        a = self._xc_half - D - hs
+        Xs = Xc[a:a + H + 2 * hs - 1]
+        view = np.lib.stride_tricks.as_strided(Xs, shape=(H, 2 * hs), strides=(Xs.strides[0], Xs.strides[0]),
+                                               writeable=False)
+        energy = np.correlate(Xs.real ** 2 + Xs.imag ** 2, self._s_Q2, "valid")
+        B = self._s_ifft.inp
+        B[:, hs:Ms - hs] = 0
+        np.multiply(view[:, hs:], self._s_Q[hs:], out=B[:, :hs])
+        np.multiply(view[:, :hs], self._s_Q[:hs], out=B[:, Ms - hs:])
+        F = self._s_ifft()
+        p, t = self._s_p, self._s_t
+        np.multiply(F.real, F.real, out=p)
+        np.multiply(F.imag, F.imag, out=t)
+        p += t
+        am = np.argmax(p, axis=1)
+        ratio = p[np.arange(H), am] / np.maximum(energy.astype(np.float64), 1e-30)
+        i = int(np.argmax(ratio))
+        if ratio[i] < self.strong_scan_threshold:
+            return None
+        d = i - D
+        tau_c = am[i] * (self.L / Ms)
+        # the full band at that carrier (and its neighbours): the code phase to half a chip, near the coarse one
+        lo, hi = max(-D, d - 1), min(D, d + 1)
+        pf, scale = self._search_power(Xc, lo, hi)
+        lags = np.arange(self.M) * self.acq_lag_step
+        near = np.abs((lags - tau_c + self.L / 2) % self.L - self.L / 2) <= 2 * self.L / Ms
+        cols = np.flatnonzero(near)
+        sub = pf[:, cols] * scale[:, None]
+        r, c = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        self.acq_steps += 1
+        res = self._track_step(x, (lo + r) * self.df, float(lags[cols[c]]), self.acq_lag_step, good)
+        if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
+            return self._locked(x, res, good, float(ratio[i]))
+        return None
+
     def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
         """A candidate of the previous window, looked at on this one before the full verification: its own
         cells only (the nearest carrier bin and its two neighbours, lags within +-2 grid steps, which holds the
@@ -646,9 +709,17 @@ class PnSounder:
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
-        # the start-up search (wide sub-ranges, a few sweeps) until the steady one (narrow, cheap) takes over
-        H = self.acq_start_bins_per_period if self.searching_fast else self.acq_bins_per_period
-        self._acq_windows += 1
+        # the start-up search: a strong pilot anywhere (the scan), and the sweep at full sensitivity from the
+        # last known carrier outwards; once it is over, the steady sweep starts again from there
+        if self.searching_fast:
+            self._acq_windows += 1
+            res = self._strong_scan(x, X, Xc, good)
+            if res is not None:
+                return res
+        elif not self._steady:
+            self._steady = True
+            self._acq_queue = []
+        H = self.acq_bins_per_period
         if not self._acq_queue or H != self._acq_h:
             self._acq_h = H
             self._acq_queue = self._subranges(H)
