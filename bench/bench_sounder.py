@@ -13,7 +13,7 @@ a vector source, one signal per regime:
     acquisition -21 dB  noise through the start-up search, then the pilot at Ec/N0 -21 dB (the acquisition
                         limit), carrier -11.9 kHz (searched last but one): the windows before the lock
     ... from the start  the same pilot from the first window (the start-up search)
-    locked -25 dB       6 windows at -10 dB to lock, then -25 dB (held, not acquirable): the locked windows
+    locked -25 dB       6 windows at 0 dB to lock, then -25 dB (held, not acquirable): the locked windows
     locked -10/+10/+30 dB   carrier 1 kHz, 2 ppm
     cfo +-11.9 kHz      10 dB, 2 ppm (acquired at the end of the first sweep)
     20 ppm              10 dB, 5 kHz, 20 ppm sample clock offset
@@ -24,7 +24,10 @@ a vector source, one signal per regime:
      time.perf_counter, best of the 3 runs per window) is counted in the regime its state says (locked or
      searching), so a "locked" figure holds only locked windows and "acquisition" only searching ones;
    - ours, flowgraph: vector source -> afar_blocks.pn_sounder -> null sinks, the whole regime signal
-     (acquisition included), process CPU time (all threads: they share the one core) and wall time;
+     (acquisition included), process CPU time (all threads: they share the one core) and wall time; for the
+     start-up regimes (a few windows) the signal is played 8 times in one run, the block's core reset at the
+     start of each play (RestartingSounder), so that the flowgraph's own start and stop do not dominate; the
+     reference gets the same 8 plays;
    - reference: vector source -> digital.fll_band_edge_cc (16 sps, 0.99, 45 taps) -> RRC fir_filter_ccf (unit
      gain, 161 taps) -> keep_one_in_n(16) -> digital.costas_loop_cc (order 2) -> stream_to_vector(4095) ->
      fft_vcc -> multiply_const_vcc(conj FFT of the chips) -> fft_vcc (inverse) -> complex_to_mag_squared ->
@@ -75,6 +78,7 @@ import pmt  # noqa: E402
 from gnuradio import analog, blocks, channels, digital, fft as grfft, filter as grfilter, gr  # noqa: E402
 
 import afar_blocks  # noqa: E402
+from afar_blocks.core import fftplan  # noqa: E402
 from afar_blocks.core.sounder import PnSounder  # noqa: E402
 from afar_blocks.core.waveform import AFAR_PILOT  # noqa: E402
 
@@ -85,6 +89,7 @@ TUNED = (2 * math.pi / 8000, 2 * math.pi / 400)
 EXAMPLE = (2 * math.pi / 100, 2 * math.pi / 100)
 SWEEP = PnSounder().acq_sweep_periods
 START = PnSounder().acq_start_windows
+REPEAT = 8  # plays of a start-up regime's signal in one flowgraph run (see RestartingSounder)
 
 
 def make_signal(n_periods, snr_db=10.0, cfo_hz=1000.0, ppm=0.0, seed=1, delay=3):
@@ -109,11 +114,30 @@ def _timed_run(tb):
     return time.perf_counter() - w0, time.process_time() - c0
 
 
-def ours_flowgraph(x, collect=False):
+class RestartingSounder(PnSounder):
+    """The core, reset every ``every`` windows: a flowgraph that plays a start-up regime's signal several times
+    over, each time from a fresh start (so that its figure is the start-up windows', not the flowgraph's own
+    start and stop, which a signal of 6 windows would be dominated by)."""
+
+    def __init__(self, every):
+        super().__init__()
+        self.every, self._n = int(every), 0
+
+    def process_period(self, x, t):
+        if self._n == self.every:
+            self.reset()
+            self._n = 0
+        self._n += 1
+        return super().process_period(x, t)
+
+
+def ours_flowgraph(x, collect=False, restart_every=None):
     """(wall s, process CPU s) of vector source -> pn_sounder -> null sinks; with collect also the power stream
-    and the meas messages."""
+    and the meas messages. restart_every: the block's core is reset every that many windows."""
     tb = gr.top_block()
     snd = afar_blocks.pn_sounder()
+    if restart_every:
+        snd.sounder = RestartingSounder(restart_every)
     tb.connect(blocks.vector_source_c(x, False), snd)
     ps = blocks.vector_sink_f() if collect else blocks.null_sink(gr.sizeof_float)
     tb.connect((snd, 0), ps)
@@ -193,7 +217,7 @@ def first_good(ok, run=10):
 def regime_signals(n):
     """name -> (signal, true carrier or None, the core state whose windows count: 'start', 'search' or
     'locked'). The steady-search regimes begin with START windows of noise (the start-up search), not counted."""
-    pre = make_signal(6, snr_db=-10.0, cfo_hz=1000.0, seed=21)
+    pre = make_signal(6, snr_db=0.0, cfo_hz=1000.0, seed=21)  # locked by the start-up's strong-pilot scan
     noise = make_signal(n + START, snr_db=None, seed=3)
     acq = make_signal(SWEEP + 4, snr_db=-21.0, cfo_hz=-11900.0, ppm=2.0, seed=5, delay=777)
     return {  # name: (signal, carrier, state counted, pilot onset window)
@@ -241,7 +265,7 @@ def core_profile(x, mask):
     """Top three own-time functions of the core over the windows in mask (the same sequence of states as in
     core_windows: the core is deterministic)."""
     s = PnSounder()
-    pr = cProfile.Profile()
+    pr = cProfile.Profile(time.thread_time)  # CPU time of this thread (wall time would count the neighbours)
     for k in range(x.size // L):
         if mask[k]:
             pr.enable()
@@ -257,6 +281,8 @@ def _pretty(name):
     """A readable name for a cProfile entry."""
     if "pocketfft" in name:
         return "FFTs (pocketfft)"
+    if "'execute' of 'pyfftw" in name:
+        return "FFTs (FFTW)"
     if name.startswith("~:<method '"):
         return "numpy " + name.split("'")[1] + (" (ufunc)" if "ufunc" in name else "")
     return name.replace("~:<built-in method ", "").rstrip(">").replace("sounder.py:", "")
@@ -290,7 +316,7 @@ class MeasStamp(gr.basic_block):
         self.got.append((time.perf_counter(), pmt.to_double(pmt.dict_ref(msg, pmt.intern("t"), pmt.from_double(-1)))))
 
 
-def latency(x):
+def latency(x, restart_every=None):
     """Latency (s) of each meas message at the real rate (see the module documentation)."""
     tb = gr.top_block()
     src = blocks.vector_source_c(x, False)
@@ -298,6 +324,8 @@ def latency(x):
     thr.set_max_noutput_items(2040)
     probe, stamp = LatencyProbe(), MeasStamp()
     snd = afar_blocks.pn_sounder()
+    if restart_every:
+        snd.sounder = RestartingSounder(restart_every)
     tb.connect(src, thr, probe, snd)
     tb.connect((snd, 0), blocks.null_sink(gr.sizeof_float))
     tb.connect((snd, 1), blocks.null_sink(gr.sizeof_float))
@@ -360,7 +388,7 @@ def main(argv=None):
     os.sched_setaffinity(0, {cpu})
     gr.logging().set_default_level(gr.log_levels.err)  # stream_to_vector(4095)'s buffer alignment notes
     print(f"bench_sounder: pinned to core {cpu}; GNU Radio {gr.version()}; load {os.getloadavg()[0]:.1f}; "
-          f"a cold sweep of +-12 kHz takes {SWEEP} windows")
+          f"a cold sweep of +-12 kHz takes {SWEEP} windows; FFTs: {fftplan.BACKEND}")
 
     # ---------------------------------------------------------------- throughput, profile, latency per regime
     sigs = regime_signals(args.periods)
@@ -375,15 +403,22 @@ def main(argv=None):
         if cfo is not None and state != "locked":
             mask &= np.arange(mask.size) < (first if first is not None else mask.size)
         ns = int(mask.sum()) * L
-        fg = best_of(lambda: ours_flowgraph(x))
-        ref = best_of(lambda: reference_flowgraph(x))
-        lat = latency(x[: min(x.size // L, 60) * L])
+        if state == "start":  # a few windows: the signal played REPEAT times, ours from a fresh start each time
+            nw = x.size // L
+            xf = np.tile(x, REPEAT)
+            fg = best_of(lambda: ours_flowgraph(xf, restart_every=nw))
+            ref = best_of(lambda: reference_flowgraph(xf))
+        else:
+            xf = x
+            fg = best_of(lambda: ours_flowgraph(x))
+            ref = best_of(lambda: reference_flowgraph(x))
+        lat = latency(xf[: min(xf.size // L, 60) * L], restart_every=x.size // L if state == "start" else None)
         prof = core_profile(x, mask)
         row = {"regime": name, "windows": int(x.size // L), "windows_counted": int(mask.sum()),
                "core_msps_cpu": msps(ns, c_cpu[mask].sum()), "core_msps_wall": msps(ns, c_wall[mask].sum()),
                "core_ms_per_window_p99_cpu": 1e3 * pct(c_cpu[mask], 99),
-               "flowgraph_msps_cpu": msps(x.size, fg[1]), "flowgraph_msps_wall": msps(x.size, fg[0]),
-               "reference_msps_cpu": msps(x.size, ref[1]), "reference_msps_wall": msps(x.size, ref[0]),
+               "flowgraph_msps_cpu": msps(xf.size, fg[1]), "flowgraph_msps_wall": msps(xf.size, fg[0]),
+               "reference_msps_cpu": msps(xf.size, ref[1]), "reference_msps_wall": msps(xf.size, ref[0]),
                "latency_ms_p50": 1e3 * pct(lat, 50), "latency_ms_p99": 1e3 * pct(lat, 99),
                "latency_messages": int(lat.size),
                "acquisition_windows": None if first is None or onset is None else first - onset, "profile": prof}
@@ -403,7 +438,7 @@ def main(argv=None):
     print(f"  worst regime for the core: {worst['regime']} {worst['core_msps_cpu']:.1f} Msps CPU "
           f"({worst['x_real_time_core']:.1f}x real time, {worst['ratio_core_over_reference']:.1f}x the reference)")
 
-    res = {"cpu": cpu, "gnuradio": gr.version(), "periods": args.periods, "sweep_windows": SWEEP,
+    res = {"cpu": cpu, "gnuradio": gr.version(), "fft_backend": fftplan.BACKEND, "load_start": os.getloadavg(), "periods": args.periods, "sweep_windows": SWEEP,
            "regimes": rows, "clean_power_db": CLEAN_POWER_DB,
            "reference_loops": {"fll_bw": TUNED[0], "costas_bw": TUNED[1]}}
 

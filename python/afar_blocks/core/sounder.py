@@ -18,16 +18,19 @@ integration over the whole 32.76 ms period is kept) is a shift of X, multiplied 
 the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples apart, half a chip), in
 place, eight hypotheses per batch; the mean power of each row comes from Parseval. The +-``max_cfo_hz`` range is
 split into sub-ranges searched one per window, starting at the last known offset and alternating right and left of
-it. After a reset, the start-up search takes ``acq_start_bins_per_period`` (160) hypotheses per window, a sweep of
-+-12 kHz in 5 windows, for ``acq_start_sweeps`` (2) sweeps; then, the pilot being absent, the steady search takes
-``acq_bins_per_period`` (16): what one core affords at 10x real time for as long as the pilot stays away (a sweep
-in 51 windows, 1.7 s). A sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period
-into sub-periods would not make it cheaper (the code spans the whole period, so each sub-period still needs all
-8192 lags, and the fewer carrier hypotheses are paid back in sub-periods). Once a lock was had, the known offset's
+it (``acq_bins_per_period``, 16, per window: a sweep of +-12 kHz in 51 windows, 1.7 s, at full sensitivity). A
+sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period into sub-periods would
+not make it cheaper (the code spans the whole period, so each sub-period still needs all 8192 lags, and the fewer
+carrier hypotheses are paid back in sub-periods): the cells cost what they cost, so a faster search must look at
+fewer or cheaper cells. After a reset, the start-up search (``acq_start_windows``, 6) alternates windows of that
+sweep with windows of a scan for a strong pilot: all 789 carrier hypotheses at once on the centre of the band only
+(``strong_band_bins``, 128 bins, 1/32 of the matched filter's energy: cells 1/32 the price, 15 dB less
+sensitive), which finds a pilot present from the start at Ec/N0 >= about -3 dB on the second window wherever its
+carrier is; a weaker one is found by the sweep (near the last known carrier within two windows, elsewhere when
+the sweep gets there). Then the sweep starts again from the centre. Once a lock was had, the known offset's
 own sub-range is searched every other window, so a pilot back after a fade is found again within two windows. A
 peak at the edge of a sub-range (a strong signal's leakage) extends the search to the neighbour on the same
-window. About 1.3e5 cells are searched per window (1.3e6 at start-up), so noise alone peaks near 10.7 dB (11.6)
-above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
+window. About 1.3e5 cells are searched per window, so noise alone peaks near 10.7 dB above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
 dB, is refined by a tracking step and believed at once if its refined post-correlation SNR clears 15 dB (noise
 never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
 own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
@@ -101,6 +104,13 @@ def _geom(phase0: float, step: float, n: int, dtype=np.complex128) -> np.ndarray
     return np.multiply.outer(hi, lo).ravel()[:n]
 
 
+def _abs2(F: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """|F|^2 into ``out`` (float32), squaring F's own float view in place (F is scratch: it is destroyed)."""
+    v = F.view(np.float32).reshape(F.shape + (2,))
+    np.multiply(v, v, out=v)
+    return np.add(v[..., 0], v[..., 1], out=out)
+
+
 def _wrap(d: float, period: float) -> float:
     """d wrapped into [-period/2, period/2)."""
     return (d + period / 2.0) % period - period / 2.0
@@ -126,7 +136,8 @@ class PnSounder:
     ``acq_threshold_db`` / ``confirm_threshold_db`` / ``strong_threshold_db`` (acquisition: candidate cells,
     their verification on the next window, immediate lock), ``acq_candidates`` (candidates per window),
     ``acq_bins_per_period`` (carrier hypotheses searched per window while acquiring: the cost knob),
-    ``acq_start_bins_per_period`` / ``acq_start_sweeps`` (the faster, costlier search after a reset),
+    ``acq_start_windows`` (windows of the start-up search after a reset), ``strong_band_bins`` /
+    ``strong_threshold_scan_db`` (its strong-pilot scan: sub-band width, threshold over the mean),
     ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
     may move between two windows).
 
@@ -194,12 +205,10 @@ class PnSounder:
         self.Qc_band64 = self.Qc_band.astype(np.complex64)
         self._Q2_band = (np.abs(self.Qc_band) ** 2).astype(np.float32)
         self.omega = _TWO_PI * self.band_f / L  # rad per sample of lag
-        # folding the band modulo the number of chips (for the 1 sample/chip correlation)
-        fold = self.band_f % N
-        self._fold_a = slice(0, min(N, self.W))
-        self._fold_b = slice(min(N, self.W), self.W)
-        self._fold_ia = fold[self._fold_a]
-        self._fold_ib = fold[self._fold_b]
+        # folding the band modulo the number of chips (for the 1 sample/chip correlation), as a reshape: the band
+        # placed at its first bin's position modulo N in rows of N, summed
+        self._fold_o = int(self.band_f[0] % N)
+        self._fold_rows = -(-(self._fold_o + self.W) // N)
         # acquisition: lags on an M-point grid (M >= band width)
         self.M = sfft.next_fast_len(self.W)
         self.acq_lag_step = L / self.M
@@ -223,7 +232,6 @@ class PnSounder:
         self._ifft_acq = Plan((self._CHUNK, self.M), inverse=True, inplace=True)
         # search scratch, reused (fresh megabyte arrays per call cost as much as the transforms on a busy machine)
         self._bbuf = self._ifft_acq.inp
-        self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._xc_half = self.bh + self.max_bin + 2
         # the start-up's strong-pilot scan: the whole carrier range at once, on the centre of the band only
@@ -234,7 +242,9 @@ class PnSounder:
         self._s_Q = qs.astype(np.complex64)
         self._s_Q2 = (np.abs(qs) ** 2).astype(np.float32)
         self._s_H = 2 * self.max_bin + 1
-        self._s_ifft = None  # made on first use (1.6 MB)
+        H = 2 * self.max_bin + 1
+        self._s_ifft = Plan((H, self._s_M), inverse=True, inplace=True)
+        self._s_p = np.zeros((H, self._s_M), np.float32)
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -410,12 +420,17 @@ class PnSounder:
     def _fold(self, R: np.ndarray, phi: float) -> np.ndarray:
         """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips: its inverse
         N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
-        v = R * _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W)
-        F = np.zeros(self.N, dtype=np.complex128)
-        F[self._fold_ia] = v[self._fold_a]
-        if self._fold_ib.size:
-            F[self._fold_ib] += v[self._fold_b]
-        return F
+        Z = np.zeros(self._fold_rows * self.N, dtype=np.complex128)
+        o = self._fold_o
+        np.multiply(R, _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W), out=Z[o:o + self.W])
+        return Z.reshape(self._fold_rows, self.N).sum(axis=0)
+
+    def _band(self, X: np.ndarray, shift: int) -> np.ndarray:
+        """X at the band's bins + shift (an L-point spectrum), complex128, from two slices (no fancy index)."""
+        lo = (self.band_f[0] + shift) % self.L
+        if lo + self.W <= self.L:
+            return X[lo:lo + self.W].astype(np.complex128)
+        return np.concatenate((X[lo:], X[:lo + self.W - self.L])).astype(np.complex128)
 
     def _c_from_R(self, R: np.ndarray, phi: float) -> np.ndarray:
         """AERPAW's correlation vector: r at phi + sps*k, one sample per chip."""
@@ -508,7 +523,7 @@ class PnSounder:
         # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
         np.multiply(x, _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), out=xq)
         X = self._fft_trk()  # of xq (the plan's input buffer)
-        R = X[self.band_idx].astype(np.complex128) * self.Qc_band
+        R = self._band(X, 0) * self.Qc_band
         return self._measure(R, delay_pred, radius, good, cfo)
 
     def _measure(self, R: np.ndarray, delay_pred: float, radius: float, good: float, cfo: float) -> dict:
@@ -587,7 +602,7 @@ class PnSounder:
         if self._pbuf.shape[0] < H:
             self._pbuf = np.empty((H, M), np.float32)
         out = self._pbuf[:H]
-        B, tmp = self._bbuf, self._tbuf
+        B = self._bbuf
         for s in range(0, H, self._CHUNK):
             v = view[s:s + self._CHUNK]
             n = v.shape[0]
@@ -596,10 +611,7 @@ class PnSounder:
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
             F = self._ifft_acq.rows(n)()  # in place in the buffer
-            p = out[s:s + n]
-            np.multiply(F.real, F.real, out=p)
-            np.multiply(F.imag, F.imag, out=tmp[:n])
-            p += tmp[:n]
+            _abs2(F, out[s:s + n])
         return out, scale
 
     def _search(self, X: np.ndarray, lo: int, hi: int):
@@ -615,7 +627,7 @@ class PnSounder:
         K = self._xc_half
         return np.concatenate((X[self.L - K:], X[:K + 1]))
 
-    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float) -> dict | None:
+    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float) -> tuple[dict | None, float]:
         """The start-up's scan for a strong pilot: every carrier hypothesis of +-max_cfo_hz (789 bins) at once,
         each on the centre of the band only (``strong_band_bins``, 128: +-2 kHz of the +-124 kHz; its share of
         the matched filter's energy is 2 x 64/4095 x 0.5 x (1 + 1) ~ 1/32, i.e. 15 dB less than the full band)
@@ -627,10 +639,6 @@ class PnSounder:
         carrier bins, all lags) and by a tracking step before it is believed (the strong threshold, 15 dB)."""
         hs, Ms, D = self._s_half, self._s_M, self.max_bin
         H = self._s_H
-        if self._s_ifft is None:
-            self._s_ifft = Plan((H, Ms), inverse=True, inplace=True)
-            self._s_p = np.empty((H, Ms), np.float32)
-            self._s_t = np.empty((H, Ms), np.float32)
         a = self._xc_half - D - hs
         Xs = Xc[a:a + H + 2 * hs - 1]
         view = np.lib.stride_tricks.as_strided(Xs, shape=(H, 2 * hs), strides=(Xs.strides[0], Xs.strides[0]),
@@ -641,15 +649,13 @@ class PnSounder:
         np.multiply(view[:, hs:], self._s_Q[hs:], out=B[:, :hs])
         np.multiply(view[:, :hs], self._s_Q[:hs], out=B[:, Ms - hs:])
         F = self._s_ifft()
-        p, t = self._s_p, self._s_t
-        np.multiply(F.real, F.real, out=p)
-        np.multiply(F.imag, F.imag, out=t)
-        p += t
+        p = _abs2(F, self._s_p)
         am = np.argmax(p, axis=1)
         ratio = p[np.arange(H), am] / np.maximum(energy.astype(np.float64), 1e-30)
         i = int(np.argmax(ratio))
-        if ratio[i] < self.strong_scan_threshold:
-            return None
+        best = float(ratio[i])
+        if best < self.strong_scan_threshold:
+            return None, best
         d = i - D
         tau_c = am[i] * (self.L / Ms)
         # the full band at that carrier (and its neighbours): the code phase to half a chip, near the coarse one
@@ -663,8 +669,8 @@ class PnSounder:
         self.acq_steps += 1
         res = self._track_step(x, (lo + r) * self.df, float(lags[cols[c]]), self.acq_lag_step, good)
         if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
-            return self._locked(x, res, good, float(ratio[i]))
-        return None
+            return self._locked(x, res, good, best), best
+        return None, best
 
     def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
         """A candidate of the previous window, looked at on this one before the full verification: its own
@@ -709,13 +715,14 @@ class PnSounder:
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
-        # the start-up search: a strong pilot anywhere (the scan), and the sweep at full sensitivity from the
-        # last known carrier outwards; once it is over, the steady sweep starts again from there
+        # the start-up search: windows of the sweep at full sensitivity from the last known carrier outwards
+        # (the first, third, ...) and of the scan for a strong pilot anywhere (the second, fourth, ...: each
+        # costs about what a window of the sweep does); once it is over, the sweep starts again from the centre
         if self.searching_fast:
             self._acq_windows += 1
-            res = self._strong_scan(x, X, Xc, good)
-            if res is not None:
-                return res
+            if self._acq_windows % 2 == 0:
+                res, best = self._strong_scan(x, X, Xc, good)
+                return res if res is not None else self._not_found(X, good, best)
         elif not self._steady:
             self._steady = True
             self._acq_queue = []
@@ -788,9 +795,12 @@ class PnSounder:
                 self._pending.append((res["cfo_hz"], res["delay"]))
             else:
                 self._pending.append((d * self.df, tau))
-        # not found: AERPAW's readings at the last known carrier and phase, nothing calibrated
+        return self._not_found(X, good, best)
+
+    def _not_found(self, X: np.ndarray, good: float, best: float) -> dict:
+        """Not found: AERPAW's readings at the last known carrier and phase, nothing calibrated."""
         dl = int(round(self.last_cfo_hz / self.df))
-        R = X[(self.band_idx + dl) % self.L].astype(np.complex128) * self.Qc_band
+        R = self._band(X, dl) * self.Qc_band
         c = self._c_from_R(R, self.last_delay % self.sps) / good
         return {"detected": False, "c": c, "acq_ratio_db": 10 * math.log10(max(best, 1e-30)),
                 "cfo_hz": math.nan, "delay": math.nan}
