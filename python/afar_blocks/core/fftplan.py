@@ -38,14 +38,20 @@ class Plan:
     buffer when ``inplace``). Fill ``inp`` (or a leading slice of its rows, see ``rows``), call, read ``out``:
     the result is overwritten by the next call."""
 
-    def __init__(self, shape, *, inverse: bool = False, inplace: bool = False, dtype=np.complex64):
+    def __init__(self, shape, *, inverse: bool = False, inplace: bool = False, dtype=np.complex64,
+                 backend: str | None = None):
+        if backend not in (None, "fftw", "pocketfft"):
+            raise ValueError(f"backend must be 'fftw' or 'pocketfft', got {backend!r}")
+        if backend == "fftw" and _pyfftw is None:
+            raise ValueError("backend 'fftw' asked for, but pyfftw is not installed (Debian: python3-pyfftw)")
+        use_fftw = _pyfftw is not None and backend != "pocketfft"
         self.shape = tuple(int(s) for s in np.atleast_1d(shape))
         self.inverse = bool(inverse)
         self.inp = _empty(self.shape, dtype)
         self.inp[...] = 0
         self.out = self.inp if inplace else _empty(self.shape, dtype)
         self._fftw = None
-        if _pyfftw is not None:
+        if use_fftw:
             self._fftw = _pyfftw.FFTW(self.inp, self.out, axes=(-1,),
                                       direction="FFTW_BACKWARD" if inverse else "FFTW_FORWARD",
                                       flags=("FFTW_ESTIMATE",), threads=1)
@@ -74,7 +80,7 @@ class Plan:
             p.out = self.out[:n] if self.out is not self.inp else p.inp
             p._sub = {}
             p._fftw = None
-            if self._fftw is not None:
+            if self._fftw is not None:  # the same backend as this plan
                 p._fftw = _pyfftw.FFTW(p.inp, p.out, axes=(-1,),
                                        direction="FFTW_BACKWARD" if self.inverse else "FFTW_FORWARD",
                                        flags=("FFTW_ESTIMATE",), threads=1)
