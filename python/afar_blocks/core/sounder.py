@@ -209,6 +209,8 @@ class PnSounder:
         # placed at its first bin's position modulo N in rows of N, summed
         self._fold_o = int(self.band_f[0] % N)
         self._fold_rows = -(-(self._fold_o + self.W) // N)
+        # the N-point inverse transforms of folded bands (complex128: the readings' precision), 1, 2 or 4 at once
+        self._ifft_n = {k: Plan((k, N), inverse=True, inplace=True, dtype=np.complex128) for k in (1, 2, 4)}
         # acquisition: lags on an M-point grid (M >= band width)
         self.M = sfft.next_fast_len(self.W)
         self.acq_lag_step = L / self.M
@@ -398,10 +400,16 @@ class PnSounder:
 
     def _reading(self, res: dict, t: float) -> dict | None:
         c = res["c"]
-        k0 = int(np.argmax(np.abs(c)))
-        cr = np.roll(c, 2 - k0)  # AERPAW: peak at index 2
-        peak3 = abs(complex(cr[1] + cr[2] + cr[3]))
-        floor = abs(complex(np.mean(cr[2000:3000]))) if cr.size >= 3000 else abs(complex(np.mean(cr[cr.size // 2:])))
+        n = c.size
+        k0 = int(np.argmax(c.real ** 2 + c.imag ** 2))
+        # AERPAW's c rolled so that its peak is at index 2 (cr[i] = c[(i + k0 - 2) mod n]), read without the roll
+        peak3 = abs(complex(c[(k0 - 1) % n] + c[k0] + c[(k0 + 1) % n]))
+        a, b = (2000, 3000) if n >= 3000 else (n // 2, n)
+        s0 = (a + k0 - 2) % n
+        seg = c[s0:s0 + (b - a)]
+        if seg.size < b - a:
+            seg = np.concatenate((seg, c[:b - a - seg.size]))
+        floor = abs(complex(np.mean(seg)))
         with np.errstate(divide="ignore", invalid="ignore"):
             power_db = 20.0 * math.log10(peak3) - self.rx_gain_db if peak3 > 0 else -math.inf
             quality_db = 20.0 * math.log10(peak3) - 20.0 * math.log10(floor) if peak3 > 0 and floor > 0 else math.nan
@@ -417,13 +425,20 @@ class PnSounder:
         return dict(zip(KEYS["meas"], (float(v) for v in vals)))
 
     # -- correlation helpers (R = band spectrum of the correlation, i.e. X[band] * conj(Q[band]))
-    def _fold(self, R: np.ndarray, phi: float) -> np.ndarray:
-        """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips: its inverse
-        N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
+    def _fold(self, R: np.ndarray, phi: float, out: np.ndarray | None = None) -> np.ndarray:
+        """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips (into ``out``,
+        N complex128, if given): its inverse N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
         Z = np.zeros(self._fold_rows * self.N, dtype=np.complex128)
         o = self._fold_o
         np.multiply(R, _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W), out=Z[o:o + self.W])
-        return Z.reshape(self._fold_rows, self.N).sum(axis=0)
+        return Z.reshape(self._fold_rows, self.N).sum(axis=0, out=out)
+
+    def _folded_ifft(self, R: np.ndarray, phis) -> np.ndarray:
+        """r at phi + sps * k (k = 0..N-1) for each phi of ``phis`` (1, 2 or 4 of them): rows of a new array."""
+        plan = self._ifft_n[len(phis)]
+        for i, phi in enumerate(phis):
+            self._fold(R, phi, out=plan.inp[i])
+        return plan() * (1.0 / self.L)  # unnormalised inverse: x (1/N) x (N/L)
 
     def _band(self, X: np.ndarray, shift: int) -> np.ndarray:
         """X at the band's bins + shift (an L-point spectrum), complex128, from two slices (no fancy index)."""
@@ -434,19 +449,17 @@ class PnSounder:
 
     def _c_from_R(self, R: np.ndarray, phi: float) -> np.ndarray:
         """AERPAW's correlation vector: r at phi + sps*k, one sample per chip."""
-        return sfft.ifft(self._fold(R, phi), workers=1) * (self.N / self.L)
+        return self._folded_ifft(R, (phi,))[0]
 
     def _corr2(self, R: np.ndarray, phi: float) -> np.ndarray:
         """r at 2 samples per chip from phi: element 2k is r(phi + sps*k), 2k+1 is r(phi + sps*(k + 1/2))."""
-        F = np.stack([self._fold(R, phi), self._fold(R, phi + self.sps / 2.0)])
-        c = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        c = self._folded_ifft(R, (phi, phi + self.sps / 2.0))
         return c.T.ravel()
 
     def _lattice_from_R(self, R: np.ndarray, phi0: float) -> np.ndarray:
         """r on a lattice of 4 points per chip starting at phi0: element 4k+i is r(phi0 + sps*(k + i/4))."""
         step = self.sps / 4.0
-        F = np.stack([self._fold(R, phi0 + i * step) for i in range(4)])
-        lat = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        lat = self._folded_ifft(R, [phi0 + i * step for i in range(4)])
         return lat.T.ravel()
 
     def _r_derivs(self, R: np.ndarray, tau: float):
