@@ -8,14 +8,16 @@ The whole process is pinned to one core (sched_setaffinity; GNU Radio's threads 
 runs on one core. Inputs: the AFAR pilot (2 Msps) through channels.channel_model, held in memory and played by
 a vector source, one signal per regime:
 
-    start-up search     white noise, the first windows after a reset (the wide search: a sweep in 5 windows)
+    start-up search     white noise, the first windows after a reset (the sweep's windows alternating with the
+                        strong-pilot scan's)
     noise               pilot absent (white noise): the steady search, every window after the start-up ones
     acquisition -21 dB  noise through the start-up search, then the pilot at Ec/N0 -21 dB (the acquisition
                         limit), carrier -11.9 kHz (searched last but one): the windows before the lock
-    ... from the start  the same pilot from the first window (the start-up search)
+    ... from the start  the same pilot from the first window (the start-up search; 12 windows, its acquisition
+                        latency from the same pilot over SWEEP + 4 windows)
     locked -25 dB       6 windows at 0 dB to lock, then -25 dB (held, not acquirable): the locked windows
     locked -10/+10/+30 dB   carrier 1 kHz, 2 ppm
-    cfo +-11.9 kHz      10 dB, 2 ppm (acquired at the end of the first sweep)
+    cfo +-11.9 kHz      10 dB, 2 ppm (acquired by the start-up's strong-pilot scan)
     20 ppm              10 dB, 5 kHz, 20 ppm sample clock offset
 
 1. Throughput per regime (Msps), each the best of 3 runs (the machine is shared), as thread CPU time of the
@@ -89,6 +91,7 @@ TUNED = (2 * math.pi / 8000, 2 * math.pi / 400)
 EXAMPLE = (2 * math.pi / 100, 2 * math.pi / 100)
 SWEEP = PnSounder().acq_sweep_periods
 START = PnSounder().acq_start_windows
+LONGER = {}  # regime -> a longer signal of the same pilot, for the acquisition latency when the regime's is short
 REPEAT = 8  # plays of a start-up regime's signal in one flowgraph run (see RestartingSounder)
 
 
@@ -220,6 +223,7 @@ def regime_signals(n):
     pre = make_signal(6, snr_db=0.0, cfo_hz=1000.0, seed=21)  # locked by the start-up's strong-pilot scan
     noise = make_signal(n + START, snr_db=None, seed=3)
     acq = make_signal(SWEEP + 4, snr_db=-21.0, cfo_hz=-11900.0, ppm=2.0, seed=5, delay=777)
+    LONGER["acquisition -21 dB from the start"] = acq  # the pilot present from the start, until found
     return {  # name: (signal, carrier, state counted, pilot onset window)
         "start-up search": (noise[:START * L], None, "start", None),
         "noise": (noise, None, "search", None),
@@ -399,6 +403,8 @@ def main(argv=None):
           f"{'x RT':>5} {'lat p50/p99 ms':>14} {'acq':>4}  profile")
     for name, (x, cfo, state, onset) in sigs.items():
         c_cpu, c_wall, states, first = core_windows(x, cfo)
+        if first is None and name in LONGER:  # its acquisition latency, from the same pilot for longer (core)
+            first = core_windows(LONGER[name], cfo, runs=1)[3]
         mask = states == state
         if cfo is not None and state != "locked":
             mask &= np.arange(mask.size) < (first if first is not None else mask.size)
