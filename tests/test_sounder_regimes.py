@@ -5,8 +5,9 @@
   raised-cosine spectrum is flat near its centre), i.e. 15 dB less than the full band. At Ec/N0 0 dB the full
   band gives a post-correlation SNR of 0 + 10 log10(4095) = 36.1 dB; the scan's cells then hold >= 36.1 - 15 -
   3.9 (half a carrier bin) - 0.9 (half a lag step at twice the sub-band's rate) = 16.3 dB, over its 13.5 dB
-  threshold, wherever the carrier is. The scan runs on the second start-up window (the first is the sweep's
-  centre), so the first calibrated reading is at window 1 (or 2 after a refinement), with the right carrier.
+  threshold, wherever the carrier is. The scan takes the lower carriers on the 2nd start-up window and the
+  upper ones on the 3rd (the 1st is the sweep's centre), so the first calibrated reading is at window 1 or 2,
+  with the right carrier.
 - core.fftplan: FFTW (pyfftw) and pocketfft plans give numpy's unnormalised transforms to float32 rounding.
 """
 import math

@@ -22,11 +22,11 @@ it (``acq_bins_per_period``, 16, per window: a sweep of +-12 kHz in 51 windows, 
 sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period into sub-periods would
 not make it cheaper (the code spans the whole period, so each sub-period still needs all 8192 lags, and the fewer
 carrier hypotheses are paid back in sub-periods): the cells cost what they cost, so a faster search must look at
-fewer or cheaper cells. After a reset, the start-up search (``acq_start_windows``, 6) alternates windows of that
-sweep with windows of a scan for a strong pilot: all 789 carrier hypotheses at once on the centre of the band only
-(``strong_band_bins``, 128 bins, 1/32 of the matched filter's energy: cells 1/32 the price, 15 dB less
-sensitive), which finds a pilot present from the start at Ec/N0 >= about -3 dB on the second window wherever its
-carrier is; a weaker one is found by the sweep (near the last known carrier within two windows, elsewhere when
+fewer or cheaper cells. After a reset, the start-up search (``acq_start_windows``, 6) takes one window of that
+sweep in three; the two others scan for a strong pilot, the inner (+-6 kHz) then the outer half of the 789
+carrier hypotheses at once on the centre of the band only (``strong_band_bins``, 128 bins, 1/32 of the matched filter's
+energy: cells 1/32 the price, 15 dB less sensitive), which finds a pilot present from the start at Ec/N0 >=
+about -3 dB on the 2nd or 3rd window wherever its carrier is; a weaker one is found by the sweep (near the last known carrier within two windows, elsewhere when
 the sweep gets there). Then the sweep starts again from the centre. Once a lock was had, the known offset's
 own sub-range is searched every other window, so a pilot back after a fade is found again within two windows. A
 peak at the edge of a sub-range (a strong signal's leakage) extends the search to the neighbour on the same
@@ -640,36 +640,49 @@ class PnSounder:
         K = self._xc_half
         return np.concatenate((X[self.L - K:], X[:K + 1]))
 
-    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float) -> tuple[dict | None, float]:
-        """The start-up's scan for a strong pilot: every carrier hypothesis of +-max_cfo_hz (789 bins) at once,
-        each on the centre of the band only (``strong_band_bins``, 128: +-2 kHz of the +-124 kHz; its share of
-        the matched filter's energy is 2 x 64/4095 x 0.5 x (1 + 1) ~ 1/32, i.e. 15 dB less than the full band)
-        with lags every L/256 samples (the sub-band's correlation peak is L/128 wide). The cells cost 1/32 of
-        the full-band ones: the whole range costs about as much as 16 full-band hypotheses. A pilot present
-        from the start at post-correlation SNR 36 dB (Ec/N0 0 dB) peaks there at ~20 dB over the mean, less
-        the carrier and lag grid losses (<= 3.9 and 0.9 dB); noise, over ~1e5 independent cells, passes the
-        13.5 dB threshold about once in 5e4 windows, and a peak that passes is refined on the full band (3
-        carrier bins, all lags) and by a tracking step before it is believed (the strong threshold, 15 dB)."""
+    def _scan_rows(self, Xc: np.ndarray, i0: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+        """The strong-pilot scan's rows i0..i0+H-1 (carrier bins i - max_bin): per row the peak over the mean of
+        the sub-band correlation power, and the lag of that peak (in steps of L / _s_M samples)."""
         hs, Ms, D = self._s_half, self._s_M, self.max_bin
-        H = self._s_H
-        a = self._xc_half - D - hs
+        a = self._xc_half - D - hs + i0
         Xs = Xc[a:a + H + 2 * hs - 1]
         view = np.lib.stride_tricks.as_strided(Xs, shape=(H, 2 * hs), strides=(Xs.strides[0], Xs.strides[0]),
                                                writeable=False)
         energy = np.correlate(Xs.real ** 2 + Xs.imag ** 2, self._s_Q2, "valid")
-        B = self._s_ifft.inp
+        plan = self._s_ifft.rows(H)
+        B = plan.inp
         B[:, hs:Ms - hs] = 0
         np.multiply(view[:, hs:], self._s_Q[hs:], out=B[:, :hs])
         np.multiply(view[:, :hs], self._s_Q[:hs], out=B[:, Ms - hs:])
-        F = self._s_ifft()
-        p = _abs2(F, self._s_p)
+        p = _abs2(plan(), self._s_p[:H])
         am = np.argmax(p, axis=1)
-        ratio = p[np.arange(H), am] / np.maximum(energy.astype(np.float64), 1e-30)
+        return p[np.arange(H), am] / np.maximum(energy.astype(np.float64), 1e-30), am
+
+    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float,
+                     part: int = 0) -> tuple[dict | None, float]:
+        """The start-up's scan for a strong pilot: the carrier hypotheses of +-max_cfo_hz (789 bins), the inner
+        half of them (part 0: within +-max_cfo_hz/2) or the outer half (part 1), at once, each on the centre of
+        the band only (``strong_band_bins``, 128: +-2 kHz of the +-124 kHz; its share of the matched filter's
+        energy is 2 x 64/4095 x 0.5 x (1 + 1) ~ 1/32, i.e. 15 dB less than the full band) with lags every L/256
+        samples (the sub-band's correlation peak is L/128 wide). The cells cost 1/32 of the full-band ones: the
+        whole range costs about as much as 25 full-band hypotheses, half of it per window. A pilot present
+        from the start at post-correlation SNR 36 dB (Ec/N0 0 dB) peaks there at ~20 dB over the mean, less
+        the carrier and lag grid losses (<= 3.9 and 0.9 dB); noise, over ~1e5 independent cells, passes the
+        13.5 dB threshold about once in 5e4 windows, and a peak that passes is refined on the full band (3
+        carrier bins, all lags) and by a tracking step before it is believed (the strong threshold, 15 dB)."""
+        Hs, D = self._s_H, self.max_bin
+        q = Hs // 4
+        pieces = [(q, Hs - 2 * q)] if part == 0 else [(0, q), (Hs - q, q)]
+        got = [self._scan_rows(Xc, i0, H) for i0, H in pieces]
+        ratio = np.concatenate([g[0] for g in got])
+        am = np.concatenate([g[1] for g in got])
+        rows = np.concatenate([np.arange(i0, i0 + H) for i0, H in pieces])
+        Ms = self._s_M
         i = int(np.argmax(ratio))
         best = float(ratio[i])
         if best < self.strong_scan_threshold:
             return None, best
-        d = i - D
+        d = int(rows[i]) - D
         tau_c = am[i] * (self.L / Ms)
         # the full band at that carrier (and its neighbours): the code phase to half a chip, near the coarse one
         lo, hi = max(-D, d - 1), min(D, d + 1)
@@ -729,12 +742,14 @@ class PnSounder:
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
         # the start-up search: windows of the sweep at full sensitivity from the last known carrier outwards
-        # (the first, third, ...) and of the scan for a strong pilot anywhere (the second, fourth, ...: each
-        # costs about what a window of the sweep does); once it is over, the sweep starts again from the centre
+        # (the 1st, 4th, ...) and of the scan for a strong pilot, the inner carriers on the 2nd, 5th, ... and the
+        # outer ones on the 3rd, 6th, ... (each about the cost of a sweep's window: the start-up costs what the
+        # steady search does); once it is over, the sweep starts again from the centre
         if self.searching_fast:
             self._acq_windows += 1
-            if self._acq_windows % 2 == 0:
-                res, best = self._strong_scan(x, X, Xc, good)
+            phase = (self._acq_windows - 1) % 3
+            if phase:
+                res, best = self._strong_scan(x, X, Xc, good, phase - 1)
                 return res if res is not None else self._not_found(X, good, best)
         elif not self._steady:
             self._steady = True
