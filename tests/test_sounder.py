@@ -24,7 +24,7 @@ from afar_blocks.pmtutil import from_pmt
 L = AFAR_PILOT.period_samples
 FS = AFAR_PILOT.samp_rate
 SPS = AFAR_PILOT.samples_per_chip
-ACQ_PERIODS = 6  # +-12 kHz in sub-ranges of 160 bins: the last one is searched in the 5th window
+ACQ_PERIODS = 6  # a strong pilot anywhere in +-12 kHz: found by the start-up scan on the 2nd or 3rd window
 
 
 def pilot_power(spec=AFAR_PILOT, level=1.0, taps=(1.0,)):
