@@ -231,3 +231,81 @@ def test_bad_planner_configuration_is_refused():
         planner_config("default", {"speed": 3})
     with pytest.raises(ValueError, match="step_min_m"):
         planner_config("paper", {"step_min_m": 40})
+
+
+# ------------------------------------------------------------------ the estimate rules (core/estimate.py)
+def test_estimate_rules_on_a_split_posterior():
+    """Two point masses 0.6 at A and 0.4 at B, 100 m apart. E|x - c| = 0.6 |A - c| + 0.4 |B - c| is least at A
+    (moving from A towards B by t costs 0.6 t and saves 0.4 t), so the geometric median is A, with an expected
+    error of 0.4 x 100 = 40 m and an RMS one of sqrt(0.4) x 100 = 63.2 m; the mean is the point 40 m from A,
+    where neither hypothesis lies; the peak rule keeps A alone (B is log(1.5) = 0.41 nats below it, within the
+    credible peak of 3 nats: both, i.e. the mean, unless hpd_nats is below 0.41)."""
+    from afar_blocks.core import estimate as E
+    e = np.array([0.0, 100.0, 50.0])
+    n = np.array([0.0, 0.0, 80.0])
+    ll = np.log([0.6, 0.4, 1e-30])
+    ge, gn = E.point_estimate("geomedian", ll, e, n)
+    assert math.hypot(ge, gn) < 0.5, (ge, gn)                      # Weiszfeld converges to A (tolerance 0.05 m/step)
+    me, mn = E.point_estimate("mean", ll, e, n)
+    assert abs(me - 40.0) < 1e-6 and abs(mn) < 1e-6
+    pe, pn = E.point_estimate("peak", ll, e, n, hpd_nats=0.2)
+    assert abs(pe) < 1e-9 and abs(pn) < 1e-9
+    exp_err, rms = E.expected_error(E.weights(ll), e, n, 0.0, 0.0)
+    assert abs(exp_err - 40.0) < 1e-6 and abs(rms - math.sqrt(0.4) * 100.0) < 1e-6
+    # tempering by 2 weighs them sqrt(0.6) : sqrt(0.4) = 0.55 : 0.45: the median still at A, the mean 45 m away
+    me2, _ = E.point_estimate("mean", ll, e, n, temper=2.0)
+    w = np.sqrt([0.6, 0.4]) / np.sqrt([0.6, 0.4]).sum()
+    assert abs(me2 - 100.0 * w[1]) < 1e-6
+    with pytest.raises(ValueError, match="unknown estimate rule"):
+        E.point_estimate("mode", ll, e, n)
+    with pytest.raises(ValueError, match="temper"):
+        E.weights(ll, 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        E.weights([-np.inf, np.nan])
+
+
+def test_map_estimate_reports_the_expected_error_and_follows_its_rule():
+    """The map's estimate carries E[distance] beside sigma_m (RMS distance, same tempered posterior), so
+    expected_error_m <= sigma_m (Jensen); each rule's point is the one core/estimate.py gives."""
+    from afar_blocks.core import estimate as E
+    samples, _ = synthetic(120, seed=9, tx=(130.0, 345.0))
+    for rule in ("peak", "geomedian", "mean"):
+        m = make_radio_map("default", {"estimate_rule": rule, "estimate_temper": 2.0})
+        m._batch_add(samples)
+        est = m.estimate()
+        assert 0 < est["expected_error_m"] <= est["sigma_m"] + 1e-9
+        ll, _ = m.log_posterior()
+        e, n = E.point_estimate(rule, ll, m.cand_e, m.cand_n, hpd_nats=m.cfg.hpd_nats, temper=2.0)
+        assert abs(est["e_m"] - e) < 1e-9 and abs(est["n_m"] - n) < 1e-9 and est["rule"] == rule
+    with pytest.raises(ValueError, match="estimate_rule"):
+        make_radio_map("default", {"estimate_rule": "best"})
+
+
+def test_exploring_particles_keep_the_rival_hypotheses():
+    """With half the particles from the posterior^(1/4), the particle cloud is wider than the exact
+    posterior's (a tempered posterior is flatter: its spread can only grow), the weights still sum to 1, the
+    tempered half holds half the weight; and the planner still answers inside the box at every altitude it may
+    choose."""
+    samples, _ = synthetic(120, seed=9, tx=(130.0, 345.0))
+    m = make_radio_map("default")
+    m._batch_add(samples)
+    exact = make_planner("default").particles(m)
+    mixed = make_planner("default", {"explore_mix": 0.5, "explore_temper": 4.0}).particles(m)
+
+    def spread(p):
+        ce, cn = p["w"] @ p["e"], p["w"] @ p["n"]
+        return math.sqrt(p["w"] @ ((p["e"] - ce) ** 2 + (p["n"] - cn) ** 2))
+    assert abs(mixed["w"].sum() - 1.0) < 1e-12
+    k0 = make_planner("default", {"n_particles": 50}).particles(m)["w"].size
+    assert abs(mixed["w"][k0:].sum() - 0.5) < 1e-12
+    assert spread(mixed) > 1.1 * spread(exact), (spread(mixed), spread(exact))   # measured 50 vs 40 m
+    pl = make_planner("default", {"explore_mix": 0.5, "alt_choices": [40, 70, 100, 300]})
+    assert pl.altitudes() == [40.0, 70.0, 100.0]               # 300 m clipped to the 100-m limit
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        tgt, _ = pl.next_target(m, _random_drone(rng), 200.0)
+        assert F.safe_target(tgt["lat"], tgt["lon"], tgt["alt_m"]) and tgt["alt_m"] in (40.0, 70.0, 100.0), tgt
+    with pytest.raises(ValueError, match="explore_mix"):
+        planner_config("default", {"explore_mix": 1.5})
+    with pytest.raises(ValueError, match="alt_choices"):
+        planner_config("default", {"alt_choices": ["high"]})

@@ -436,6 +436,8 @@ class Mission:
                 msg = {"t_mission": float(tm), "lat": float(est["lat"]), "lon": float(est["lon"]),
                        "sigma_m": float(est.get("sigma_m", math.nan)), "mark": mark_name(mark), "mark_s": float(mark),
                        "samples": self.samples_in, "accepted": self.samples_accepted}
+                if math.isfinite(float(est.get("expected_error_m", math.nan))):
+                    msg["expected_error_m"] = float(est["expected_error_m"])  # E[distance] under the posterior
                 if early:
                     msg.update(early=True, reason=f"mission done at {tm:.1f} s, before the {mark:g}-s mark: "
                                                   "the estimate from what was measured")

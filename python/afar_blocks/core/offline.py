@@ -141,7 +141,7 @@ def replay_record(rec, presets=PRESETS, marks=(180.0, 600.0), *, map_overrides: 
             row = {"preset": preset, "mark_s": mark, "lat": est["lat"], "lon": est["lon"],
                    "sigma_m": est["sigma_m"], "error_m": _error(rec, est["lat"], est["lon"]),
                    "n_samples": len(used), "n_measured": m.n_measured, "t_last_s": samples[i - 1]["t_end"] if i else None}
-            for k in ("exponent", "p0_db", "map_lat", "map_lon"):
+            for k in ("exponent", "p0_db", "map_lat", "map_lon", "expected_error_m"):
                 if k in est:
                     row[k] = est[k]
             if isinstance(m, PhysicsRadioMap):

@@ -76,6 +76,10 @@ class PlannerConfig:
     path_step_m: float = 10.0
     overhead_s: float = 4.0
     keep_ratio: float = 0.8             # keep the current target while it scores >= keep_ratio x the best
+    explore_mix: float = 0.0            # share of the particles drawn from the posterior^(1/explore_temper)
+    explore_temper: float = 4.0         # (the rival modes a confident peak hides keep particles: see InfoPlanner)
+    alt_choices: tuple = ()             # altitudes (m) the default may fly (empty: alt_m only), within the limits
+    climb_mps: float = 2.5              # vertical speed for the time of a leg that changes altitude
     seed: int = 0
 
     def __post_init__(self):
@@ -87,6 +91,18 @@ class PlannerConfig:
             raise ValueError("step_min_m must not exceed step_max_m")
         if self.circle_n < 3 or self.n_particles < 2 or self.target_stride < 1:
             raise ValueError("circle_n >= 3, n_particles >= 2 and target_stride >= 1 are required")
+        if not 0.0 <= self.explore_mix <= 1.0:
+            raise ValueError(f"explore_mix must be in [0, 1], got {self.explore_mix!r}")
+        for name in ("explore_temper", "particle_temper", "climb_mps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"planner {name} must be a positive number, got {v!r}")
+        try:
+            alts = [float(a) for a in self.alt_choices]
+        except (TypeError, ValueError):
+            raise ValueError(f"alt_choices must be a list of altitudes in metres, got {self.alt_choices!r}") from None
+        if not all(math.isfinite(a) for a in alts):
+            raise ValueError(f"alt_choices must be finite altitudes, got {self.alt_choices!r}")
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -330,13 +346,33 @@ class InfoPlanner(Planner):
         idx = np.arange(v["lat"].size).reshape(v["lat"].shape)[::s, ::s]
         return idx.ravel(), idx.shape
 
-    def information(self, radio_map, alt_m=None, nodes=None):
+    def particles(self, radio_map):
+        """The particles the information is computed over: ``n_particles`` drawn from the posterior (tempered by
+        ``particle_temper``), a share ``explore_mix`` of them from the posterior tempered by ``explore_temper``
+        instead, with that share of the weight. A confident peak takes every particle of the exact posterior;
+        the tempered draw keeps particles on the rival modes the data have not ruled out (a rover north of the
+        drone box, the other side of a symmetric path), so the planner also flies where those hypotheses and
+        the favourite disagree, until the data settle it (then the tempered posterior is one peak too)."""
+        cfg = self.cfg
+        kx = int(round(cfg.explore_mix * cfg.n_particles))
+        k0 = cfg.n_particles - kx
+        if kx < 1:
+            return radio_map.particles(cfg.n_particles, cfg.particle_temper)
+        px = radio_map.particles(kx, cfg.explore_temper)
+        if k0 < 1:
+            return px
+        p0 = radio_map.particles(k0, cfg.particle_temper)
+        out = {k: np.concatenate([p0[k], px[k]]) for k in ("e", "n", "beta", "cov", "idx")}
+        out["w"] = np.concatenate([p0["w"] * (k0 / cfg.n_particles), px["w"] * (kx / cfg.n_particles)])
+        return out
+
+    def information(self, radio_map, alt_m=None, nodes=None, parts=None):
         """Expected information (nats) of one sample at nodes of the map's drone grid (all of them by default,
         flattened) and the nodes' ENU coordinates."""
         v = radio_map.views["drone"]
         alt = self.alt_m if alt_m is None else alt_m
         nodes = np.arange(v["e"].size) if nodes is None else nodes
-        parts = radio_map.particles(self.cfg.n_particles, self.cfg.particle_temper)
+        parts = self.particles(radio_map) if parts is None else parts
         mean, coef_var, var = radio_map.predict_particles_view("drone", alt, parts, nodes)
         w = parts["w"][:, None]
         m = (w * mean).sum(0)
@@ -344,18 +380,34 @@ class InfoPlanner(Planner):
         within = var + (w * coef_var).sum(0)
         return 0.5 * np.log1p(between / within), v["e"][nodes], v["n"][nodes]
 
+    def altitudes(self) -> list[float]:
+        """The altitudes the planner chooses from (``alt_choices`` clipped to the limits, else alt_m)."""
+        f = self.field
+        alts = sorted({float(min(max(float(a), f.alt_min_m), f.alt_max_m)) for a in self.cfg.alt_choices})
+        return alts or [self.alt_m]
+
     def next_target(self, radio_map, drone: dict, t_mission: float, history: dict | None = None):
         cfg = self.cfg
         events = []
         de, dn = _drone_enu(self.frame, drone, self.frame.to_en(*self.field.launch))
+        try:
+            dh = float(drone.get("alt_m", math.nan))
+        except (TypeError, ValueError):
+            dh = math.nan
         nodes, shape = self._nodes(radio_map)
-        info, ge, gn = self.information(radio_map, nodes=nodes)
         v = radio_map.views["drone"]
         inside = self.field.drone_box.contains(v["lat"].ravel()[nodes], v["lon"].ravel()[nodes], self.field.margin_m)
         idx = np.flatnonzero(inside)
         if idx.size == 0:
             lat, lon = self.field.drone_box.centre
             return self._target(lat, lon, drone, "no candidate target: box centre"), events
+        parts = self.particles(radio_map)
+        alts = self.altitudes()
+        ge = gn = None
+        infos = []
+        for alt in alts:
+            info, ge, gn = self.information(radio_map, alt_m=alt, nodes=nodes, parts=parts)
+            infos.append(info)
         te, tn = np.asarray(ge)[idx], np.asarray(gn)[idx]
         full = np.hypot(te - de, tn - dn)
         # receding horizon: a farther target is cut to horizon_m along its direction (re-planned on arrival)
@@ -366,27 +418,34 @@ class InfoPlanner(Planner):
         npts = max(2, int(math.ceil(cfg.horizon_m / cfg.path_step_m)) + 1)
         frac = np.linspace(0.0, 1.0, npts)[None, :]
         node = self._nearest_node(ge, gn, shape, de + (te - de)[:, None] * frac, dn + (tn - dn)[:, None] * frac)
-        # the mean along the path times the number of samples it takes = the information gathered on the way
-        score = info[node].mean(1) * np.maximum(1.0, dist / cfg.path_step_m) / (dist / max(cfg.speed_mps, 0.1)
-                                                                                + cfg.overhead_s)
-        score = np.where(dist >= cfg.min_step_m, score, -np.inf)
+        scores = []
+        for alt, info in zip(alts, infos):
+            climb = abs(alt - dh) / cfg.climb_mps if math.isfinite(dh) else 0.0
+            # the mean along the path times the number of samples it takes = the information gathered on the way
+            t_leg = np.maximum(dist / max(cfg.speed_mps, 0.1), climb) + cfg.overhead_s
+            sc = info[node].mean(1) * np.maximum(1.0, np.maximum(dist, climb * cfg.speed_mps) / cfg.path_step_m) / t_leg
+            moved = (dist >= cfg.min_step_m) | (climb * cfg.climb_mps >= cfg.min_step_m)
+            scores.append(np.where(moved, sc, -np.inf))
+        score = np.stack(scores)                     # altitudes x targets
         if not np.isfinite(score).any():
-            score = -dist  # everything is close: the nearest different node
-        k = int(np.argmax(score))
-        best = float(score[k])
+            score = np.tile(-dist, (len(alts), 1))   # everything is close: the nearest different node
+        a, k = np.unravel_index(int(np.argmax(score)), score.shape)
+        best = float(score[a, k])
         reason = "information"
         if self.current is not None:
-            ce, cn = self.frame.to_en(*self.current)
+            clat, clon, calt = self.current
+            ce, cn = self.frame.to_en(clat, clon)
             j = int(np.argmin(np.hypot(te - ce, tn - cn)))
-            if math.hypot(ce - de, cn - dn) >= cfg.min_step_m and score[j] >= cfg.keep_ratio * best:
-                k = j
+            ca = int(np.argmin([abs(x - calt) for x in alts]))
+            if math.hypot(ce - de, cn - dn) >= cfg.min_step_m and score[ca, j] >= cfg.keep_ratio * best:
+                a, k = ca, j
                 reason = "information (kept)"
         la, lo = self.frame.to_latlon(te, tn)
-        self.last_scores = {"lat": la, "lon": lo, "score": score}
+        self.last_scores = {"lat": la, "lon": lo, "score": score[a], "alt_m": alts[a]}
         lat, lon = float(la[k]), float(lo[k])
-        self.current = (lat, lon)
-        tgt = self._target(lat, lon, drone, reason)
-        tgt["info_nats"] = float(info[node[k]].mean())
+        self.current = (lat, lon, alts[a])
+        tgt = self._target(lat, lon, drone, reason, alt_m=alts[a])
+        tgt["info_nats"] = float(infos[a][node[k]].mean())
         return tgt, events
 
     @staticmethod

@@ -45,6 +45,8 @@ import scipy.linalg as sla
 import scipy.optimize as sopt
 from scipy.special import log_ndtr, ndtr
 
+from . import estimate as _est
+from .estimate import RULES as ESTIMATE_RULES
 from .field import AFAR_FIELD, Box, Field
 from .pathloss import ElevationPattern, features
 
@@ -75,6 +77,8 @@ class MapConfig:
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
     sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
+    estimate_rule: str = "peak"    # "peak" (mean over the credible peak), "geomedian", "mean" (core/estimate.py)
+    estimate_temper: float = 1.0   # the posterior to the power 1/estimate_temper for geomedian / mean
     active_nats: float = 20.0      # bounds are evaluated where the Gaussian part is within this of its top
     refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
     refit_every: int = 60
@@ -107,6 +111,10 @@ class MapConfig:
             raise ValueError("a_sd must be >= 0")
         if self.store_dtype not in ("float32", "float64"):
             raise ValueError("store_dtype must be 'float32' or 'float64'")
+        if self.estimate_rule not in ESTIMATE_RULES:
+            raise ValueError(f"estimate_rule must be one of {', '.join(ESTIMATE_RULES)}, got {self.estimate_rule!r}")
+        if not (isinstance(self.estimate_temper, (int, float)) and self.estimate_temper > 0):
+            raise ValueError(f"estimate_temper must be a positive number, got {self.estimate_temper!r}")
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -480,26 +488,24 @@ class PhysicsRadioMap:
         return (w / w.sum()).reshape(self.grid_shape)
 
     def estimate(self) -> dict:
-        """The rover estimate: lat, lon, sigma_m (and e_m, n_m, the MAP, the posterior coefficients)."""
+        """The rover estimate: lat, lon, sigma_m, expected_error_m (and e_m, n_m, the MAP, the posterior
+        coefficients). The point is ``estimate_rule`` (core/estimate.py); ``sigma_m`` is the RMS distance from
+        it, and ``expected_error_m`` the mean distance, under the posterior tempered by ``sigma_temper``."""
         ll, beta = self.log_posterior()
-        w = np.exp(ll - ll.max())
-        w /= w.sum()
-        top = ll >= ll.max() - self.cfg.hpd_nats
-        wt = w * top
-        wt /= wt.sum()
-        e = float(wt @ self.cand_e)
-        n = float(wt @ self.cand_n)
+        cfg = self.cfg
+        e, n = _est.point_estimate(cfg.estimate_rule, ll, self.cand_e, self.cand_n, hpd_nats=cfg.hpd_nats,
+                                   temper=cfg.estimate_temper)
         # sigma_m from the tempered posterior: the model is not the world (the pattern, blockage, the
         # exponent's prior), and the exact posterior is then overconfident exactly where it is wrong (a false
         # peak); to the power 1/2 it is calibrated on the twin (afar_bench closed-loop, 100 missions: error >
         # 2 sigma_m in 1 % / 4 % at 180 / 600 s instead of 7 % / 30 %; > sigma_m in 19 % / 37 %, a 2-D
         # Gaussian's 37 %), and it stays conservative on the real flights
-        wtemp = w if self.cfg.sigma_temper == 1.0 else np.exp((ll - ll.max()) / self.cfg.sigma_temper)
-        wtemp = wtemp / wtemp.sum()
-        sig = float(math.sqrt(wtemp @ ((self.cand_e - e) ** 2 + (self.cand_n - n) ** 2)))
+        wtemp = _est.weights(ll, cfg.sigma_temper)
+        exp_err, sig = _est.expected_error(wtemp, self.cand_e, self.cand_n, e, n)
         k = int(np.argmax(ll))
         lat, lon = self.frame.to_latlon(e, n)
-        return {"lat": float(lat), "lon": float(lon), "sigma_m": sig, "e_m": e, "n_m": n,
+        return {"lat": float(lat), "lon": float(lon), "sigma_m": sig, "expected_error_m": exp_err,
+                "e_m": e, "n_m": n, "rule": cfg.estimate_rule,
                 "map_lat": float(self.cand_lat[k]), "map_lon": float(self.cand_lon[k]),
                 "p0_db": float(beta[k, 0]), "exponent": float(beta[k, 1]), "pattern_amp": float(beta[k, 2]),
                 "exponent_sd": float(math.sqrt(max(self._cov[k, 1, 1], 0.0))),
