@@ -1,12 +1,13 @@
 """Tuning harness for the default planner and estimate rule, on the TUNING seeds only (3000..3199).
 
     nice -n 19 .venv/bin/python bench/tune_planner.py --seed0 3000 --missions 40 --name base \\
-        [--planner JSON] [--map JSON] [--jobs 1]
+        [--planner JSON] [--map JSON] [--summarize]
 
 Flies the default strategy (reading-level twin, as ``afar_bench closed-loop``) with the given planner/map
 overrides and, at each mark, evaluates every estimate rule of core/estimate.py on the same posterior (the rule
 does not change the path: the planner reads the posterior, not the point estimate), so one campaign compares
-them all. Prints mean / median / p90 / max / count > 100 m per rule and mark, and the share of errors beyond
+them all. One mission at a time (one core), each appended to out/tune/NAME.jsonl as it ends (a re-run resumes;
+``--summarize`` reads what is there). Prints mean / median / p90 / max / count > 100 m per rule and mark, and the share of errors beyond
 sigma_m and 2 sigma_m; writes out/tune/NAME.json. The reporting seeds (1000..1099, 5000..5099) are refused:
 values are chosen here, and reported with ``afar_bench closed-loop`` only.
 """
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
     ap.add_argument("--planner", default="{}", help="planner overrides (JSON)")
     ap.add_argument("--map", default="{}", help="radio map overrides (JSON)")
     ap.add_argument("--marks", default="180,600")
-    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--summarize", action="store_true", help="only summarise the missions already flown")
     args = ap.parse_args(argv)
     seeds = list(range(args.seed0, args.seed0 + args.missions))
     if REPORTING & set(seeds):
@@ -101,9 +102,29 @@ def main(argv=None) -> int:
         return 2
     marks = [float(m) for m in args.marks.split(",")]
     planner, mapcfg = json.loads(args.planner), json.loads(args.map)
-    from joblib import Parallel, delayed
     t0 = time.perf_counter()
-    rows = Parallel(n_jobs=args.jobs)(delayed(one)(s, planner, mapcfg, marks) for s in seeds)
+    log = Path("out/tune") / f"{args.name}.jsonl"      # one line per mission as it ends: readable mid-run
+    log.parent.mkdir(parents=True, exist_ok=True)
+    done = {}
+    if log.is_file():
+        for line in log.read_text().splitlines():
+            r = json.loads(line)
+            done[r["seed"]] = r
+    if args.summarize:
+        rows = [done[s] for s in seeds if s in done]
+    else:
+        rows = []
+        with log.open("a") as fh:
+            for s in seeds:
+                if s not in done:
+                    done[s] = one(s, planner, mapcfg, marks)
+                    fh.write(json.dumps(done[s]) + "\n")
+                    fh.flush()
+                rows.append(done[s])
+    if not rows:
+        print(f"{args.name}: no mission yet")
+        return 1
+    seeds = [r["seed"] for r in rows]
     summ = summarize(rows, marks)
     out = {"name": args.name, "seeds": seeds, "planner": planner, "map": mapcfg, "rows": rows, "summary": summ,
            "wall_s": time.perf_counter() - t0}

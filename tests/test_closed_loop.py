@@ -26,6 +26,8 @@ def test_every_strategy_flies_a_whole_mission(preset):
         assert math.isfinite(m["lat"]) and math.isfinite(m["error_m"])
         # an estimate lies in the rover box (the posterior's support), or at worst at its edge
         assert AFAR_FIELD.rover_box.contains(m["lat"], m["lon"], margin_m=-1.0)
+        if preset == "default":   # E[distance] <= RMS distance under the same posterior (Jensen)
+            assert 0 < m["expected_error_m"] <= m["sigma_m"] + 1e-9
     # every target that reached the vehicle lies inside the drone box less the margin, 20..100 m
     assert r["targets_sent"]
     for lat, lon, alt in r["targets_sent"]:
@@ -58,3 +60,17 @@ def test_lawnmower_sweeps_the_box():
     assert all(AFAR_FIELD.drone_box.contains(la, lo, AFAR_FIELD.margin_m) for la, lo in pts)
     # it starts on the lane nearest the launch point (the south-east corner)
     assert abs(pts[0][0] - AFAR_FIELD.drone_box.lat_min) < abs(pts[0][0] - AFAR_FIELD.drone_box.lat_max)
+
+
+def test_campaign_report_states_the_protocol_and_the_tail():
+    """afar_bench's report says whether the seeds are out of sample for the tuning (3000..3199 are the tuning
+    set), and counts the missions more than 100 m off (the issue-12 target) from the rows themselves."""
+    from afar_blocks.apps.bench import protocol_line, summarize, tails_markdown
+    assert "out of sample" in protocol_line(range(5000, 5100))
+    assert "IN SAMPLE" in protocol_line(range(3190, 3210))
+    rows = [{"strategy": "default", "mark_s": 600.0, "error_m": e, "sigma_m": 10.0, "expected_error_m": 8.0}
+            for e in (5.0, 50.0, 101.0, 150.0)]
+    s = summarize(rows, "strategy", [600.0])["default"]["600"]
+    assert s["over_100m"] == 2 and s["max"] == 150.0 and s["expected_error_mean"] == 8.0
+    md = "\n".join(tails_markdown({"default": {"600": s}}, [600.0]))
+    assert "| default | 600 s | 150.0 | 2 of 4 | 8.0 |" in md

@@ -55,7 +55,13 @@ def summarize(rows, key: str, marks) -> dict:
             if e.size == 0:
                 continue
             out[name][f"{mark:g}"] = {"n": int(e.size), "mean": float(e.mean()), "median": float(np.median(e)),
-                                      "p90": float(np.percentile(e, 90))}
+                                      "p90": float(np.percentile(e, 90)), "max": float(e.max()),
+                                      "over_100m": int((e > 100.0).sum())}
+            # the estimate's own expected error (E[distance] under its posterior), beside the error it made
+            x = np.array([r.get("expected_error_m") for r in rows if r[key] == name and r["mark_s"] == mark
+                          and r["error_m"] is not None and r.get("expected_error_m") is not None], float)
+            if x.size and np.isfinite(x).all():
+                out[name][f"{mark:g}"]["expected_error_mean"] = float(x.mean())
             # how honest sigma_m is: the share of errors beyond 1 and 2 sigma_m (a 2-D Gaussian: 37 %, 1.8 %)
             es = np.array([(r["error_m"], r.get("sigma_m")) for r in rows if r[key] == name and r["mark_s"] == mark
                            and r["error_m"] is not None and r.get("sigma_m") is not None], float)
@@ -99,7 +105,7 @@ def _offline_one(path: str, marks) -> list[dict]:
     for r in offline.replay_record(rec, marks=marks, baselines=True):
         rows.append({"flight": rec.name, "source": source, "estimator": r["preset"], "mark_s": float(r["mark_s"]),
                      "lat": r["lat"], "lon": r["lon"], "sigma_m": r.get("sigma_m"), "error_m": r["error_m"],
-                     "n_samples": r.get("n_samples")})
+                     "expected_error_m": r.get("expected_error_m"), "n_samples": r.get("n_samples")})
     return rows
 
 
@@ -148,6 +154,8 @@ def offline_markdown(out) -> list[str]:
         title = {"all": "all flights", "testbed": "the real testbed flights",
                  "emulator": "the AERPAW emulator flight"}.get(name, name)
         lines += _md_summary({e: s[e] for e in ESTIMATORS if e in s}, marks, f"Error (m) over {title}")
+        if name == "all" and "default" in s:
+            lines += tails_markdown({"default": s["default"]}, marks)
     return lines
 
 
@@ -198,7 +206,7 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
         rows.append({"mission": seed, "strategy": strategy, "mark_s": float(mark),
                      "lat": m["lat"] if m else None, "lon": m["lon"] if m else None,
                      "sigma_m": m.get("sigma_m") if m else None, "error_m": m["error_m"] if m else None,
-                     "crlb_m": crlb, "rover_lat": rover[0], "rover_lon": rover[1],
+                     "expected_error_m": m.get("expected_error_m") if m else None, "crlb_m": crlb, "rover_lat": rover[0], "rover_lon": rover[1],
                      "rover_in_drone_box": res["rover_in_drone_box"], "samples": res["filter_counts"]["samples"],
                      "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings",
                      "channel": res["channel_model"], "cpu_s": time.process_time() - cpu0})
@@ -501,6 +509,8 @@ def closed_markdown(out) -> list[str]:
     ch = (out.get("channel") or {}).get("model", "afar")
     lines = _md_summary(out["summary"], marks, f"Closed loop on the reading-level twin, channel {ch}: error (m) over "
                         f"{out['missions']} missions (rover uniform in the rover box)", out.get("bound_default"))
+    lines += tails_markdown(out["summary"], marks)
+    lines += [protocol_line(out["seeds"]), ""]
     t = out["targets"]
     lines.append("| target | value |")
     lines.append("| --- | --- |")
@@ -535,6 +545,36 @@ def closed_markdown(out) -> list[str]:
             lines.append(f"| {s} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
+
+
+TUNING_SEEDS = range(3000, 3200)   # the default's values were chosen on these only (bench/tune_planner.py)
+
+
+def protocol_line(seeds) -> str:
+    """Whether a campaign's seeds are out of sample for the default's tuning (README, "The presets")."""
+    seeds = list(seeds)
+    inside = sum(1 for s in seeds if s in TUNING_SEEDS)
+    if inside:
+        return (f"Protocol: {inside} of these {len(seeds)} seeds are in the tuning set 3000..3199, on which the "
+                "default's values were chosen: IN SAMPLE, not a headline figure.")
+    return (f"Protocol: seeds {seeds[0]}..{seeds[-1]} are outside the tuning set 3000..3199: no value of the default "
+            "was chosen on them (out of sample).")
+
+
+def tails_markdown(summary: dict, marks) -> list[str]:
+    """The tail of each strategy's errors (max, count > 100 m) and, where the estimate gives one, the mean of
+    its own expected error E[distance] beside the mean error."""
+    lines = ["| strategy | mark | max error | > 100 m | mean E[distance] (the estimate's own) |",
+             "| --- | --- | --- | --- | --- |"]
+    for name, per in summary.items():
+        for m in marks:
+            v = per.get(f"{m:g}")
+            if v is None or "max" not in v:
+                continue
+            x = v.get("expected_error_mean")
+            lines.append(f"| {name} | {m:g} s | {v['max']:.1f} | {v['over_100m']} of {v['n']} | "
+                         f"{'-' if x is None else f'{x:.1f}'} |")
+    return lines + [""]
 
 
 def _fmt(v) -> str:
