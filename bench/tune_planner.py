@@ -90,12 +90,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed0", type=int, default=3000)
     ap.add_argument("--missions", type=int, default=40)
     ap.add_argument("--name", required=True)
+    ap.add_argument("--seeds", default="", help="a comma-separated list of seeds instead of seed0/missions")
     ap.add_argument("--planner", default="{}", help="planner overrides (JSON)")
     ap.add_argument("--map", default="{}", help="radio map overrides (JSON)")
     ap.add_argument("--marks", default="180,600")
     ap.add_argument("--summarize", action="store_true", help="only summarise the missions already flown")
     args = ap.parse_args(argv)
-    seeds = list(range(args.seed0, args.seed0 + args.missions))
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else list(range(args.seed0, args.seed0 + args.missions))
     if REPORTING & set(seeds):
         print("tune_planner: seeds 1000..1099 and 5000..5099 are the reporting sets: tune on 3000..3199",
               file=sys.stderr)

@@ -204,9 +204,13 @@ def test_default_information_concentrates_around_the_estimate():
     m = make_radio_map("default")
     m._batch_add(samples)
     est = m.estimate()
-    info, ge, gn = make_planner("default").information(m)
+    # the exact posterior's particles: the information is around the estimate (measured 35x)
+    info, ge, gn = make_planner("default", {"explore_mix": 0.0}).information(m)
     r = np.hypot(ge - est["e_m"], gn - est["n_m"])
     assert info[r < 60].mean() > 10 * info[r > 150].mean()
+    # the default's exploring half keeps some on the far hypotheses (measured 20x more there), less than near
+    info2, _, _ = make_planner("default").information(m)
+    assert info2[r > 150].mean() > 5 * info[r > 150].mean() and info2[r < 60].mean() > info2[r > 150].mean()
 
 
 def test_default_goes_to_the_north_edge_when_the_rover_may_be_north_of_the_box():
@@ -289,7 +293,7 @@ def test_exploring_particles_keep_the_rival_hypotheses():
     samples, _ = synthetic(120, seed=9, tx=(130.0, 345.0))
     m = make_radio_map("default")
     m._batch_add(samples)
-    exact = make_planner("default").particles(m)
+    exact = make_planner("default", {"explore_mix": 0.0}).particles(m)
     mixed = make_planner("default", {"explore_mix": 0.5, "explore_temper": 4.0}).particles(m)
 
     def spread(p):

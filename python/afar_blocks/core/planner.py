@@ -76,10 +76,12 @@ class PlannerConfig:
     path_step_m: float = 10.0
     overhead_s: float = 4.0
     keep_ratio: float = 0.8             # keep the current target while it scores >= keep_ratio x the best
-    explore_mix: float = 0.0            # share of the particles drawn from the posterior^(1/explore_temper)
+    explore_mix: float = 0.5            # share of the particles drawn from the posterior^(1/explore_temper)
     explore_temper: float = 4.0         # (the rival modes a confident peak hides keep particles: see InfoPlanner)
     alt_choices: tuple = ()             # altitudes (m) the default may fly (empty: alt_m only), within the limits
     climb_mps: float = 2.5              # vertical speed for the time of a leg that changes altitude
+    alt_gate: float = 0.0               # alt_choices only while this share of the particles' weight lies
+                                        # outside the drone box (0: always)
     seed: int = 0
 
     def __post_init__(self):
@@ -380,11 +382,22 @@ class InfoPlanner(Planner):
         within = var + (w * coef_var).sum(0)
         return 0.5 * np.log1p(between / within), v["e"][nodes], v["n"][nodes]
 
-    def altitudes(self) -> list[float]:
-        """The altitudes the planner chooses from (``alt_choices`` clipped to the limits, else alt_m)."""
+    def altitudes(self, parts=None) -> list[float]:
+        """The altitudes the planner chooses from: ``alt_choices`` clipped to the limits (and the search
+        altitude), while at least ``alt_gate`` of the particles' weight lies outside the drone box; else alt_m.
+        Higher, a transmitter beyond the box's edge is seen at a steeper elevation, on the slope of the
+        antenna's overhead null, where the power tells its distance; over the box the null's edge is wider and
+        the search altitude serves."""
         f = self.field
         alts = sorted({float(min(max(float(a), f.alt_min_m), f.alt_max_m)) for a in self.cfg.alt_choices})
-        return alts or [self.alt_m]
+        if not alts:
+            return [self.alt_m]
+        if parts is not None and self.cfg.alt_gate > 0:
+            la, lo = self.frame.to_latlon(parts["e"], parts["n"])
+            out = float(parts["w"] @ ~np.asarray(f.drone_box.contains(la, lo), bool))
+            if out < self.cfg.alt_gate:
+                return [self.alt_m]
+        return sorted(set(alts) | {self.alt_m})
 
     def next_target(self, radio_map, drone: dict, t_mission: float, history: dict | None = None):
         cfg = self.cfg
@@ -402,7 +415,7 @@ class InfoPlanner(Planner):
             lat, lon = self.field.drone_box.centre
             return self._target(lat, lon, drone, "no candidate target: box centre"), events
         parts = self.particles(radio_map)
-        alts = self.altitudes()
+        alts = self.altitudes(parts)
         ge = gn = None
         infos = []
         for alt in alts:

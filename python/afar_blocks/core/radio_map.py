@@ -78,7 +78,7 @@ class MapConfig:
     hpd_nats: float = 3.0
     sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
     estimate_rule: str = "peak"    # "peak" (mean over the credible peak), "geomedian", "mean" (core/estimate.py)
-    estimate_temper: float = 1.0   # the posterior to the power 1/estimate_temper for geomedian / mean
+    estimate_temper: float = 2.0   # the posterior to the power 1/estimate_temper for geomedian / mean
     active_nats: float = 20.0      # bounds are evaluated where the Gaussian part is within this of its top
     refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
     refit_every: int = 60
