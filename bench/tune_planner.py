@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 VARIANTS = {"peak": ("peak", 1.0), "geomed1": ("geomedian", 1.0), "geomed2": ("geomedian", 2.0),
-            "geomed3": ("geomedian", 3.0), "mean1": ("mean", 1.0), "mean2": ("mean", 2.0)}
+            "geomed3": ("geomedian", 3.0), "mean1": ("mean", 1.0), "mean2": ("mean", 2.0), "auto2": ("auto", 2.0)}
 REPORTING = set(range(1000, 1100)) | set(range(5000, 5100))
 
 
@@ -46,9 +46,11 @@ def one(seed: int, planner: dict, mapcfg: dict, marks) -> dict:
         est = orig(t)
         m = st.map
         ll, _ = m.log_posterior()
-        row = {"t": float(t), "sigma_m": est["sigma_m"], "expected_error_m": est.get("expected_error_m")}
+        row = {"t": float(t), "sigma_m": est["sigma_m"], "expected_error_m": est.get("expected_error_m"),
+               "outside_share": float(E.weights(ll) @ m.outside_drone_box())}
         for name, (rule, temp) in VARIANTS.items():
-            e, n = E.point_estimate(rule, ll, m.cand_e, m.cand_n, hpd_nats=m.cfg.hpd_nats, temper=temp)
+            e, n = E.point_estimate(rule, ll, m.cand_e, m.cand_n, hpd_nats=m.cfg.hpd_nats, temper=temp,
+                                    outside=m.outside_drone_box())
             row[name] = math.hypot(e - re_, n - rn_)
         seen.append(row)
         return est
@@ -75,6 +77,8 @@ def summarize(rows, marks) -> dict:
         k = f"{mark:g}"
         rs = [r["marks"][k] for r in rows if k in r["marks"]]
         for name in VARIANTS:
+            if not all(name in r for r in rs):
+                continue
             e = np.array([r[name] for r in rs], float)
             out.setdefault(name, {})[k] = {"mean": float(e.mean()), "median": float(np.median(e)),
                                            "p90": float(np.percentile(e, 90)), "max": float(e.max()),
@@ -134,7 +138,9 @@ def main(argv=None) -> int:
     p.write_text(json.dumps(out, indent=1))
     print(f"{args.name}: {len(seeds)} missions {seeds[0]}..{seeds[-1]}, planner {planner}, map {mapcfg}, "
           f"{out['wall_s']:.0f} s wall, {np.mean([r['cpu_s'] for r in rows]):.1f} CPU-s per mission")
-    for name in VARIANTS:
+    for name in summ:
+        if name == "calibration":
+            continue
         cells = [f"{k}: {v['mean']:5.1f} / {v['median']:5.1f} / {v['p90']:5.1f} / {v['max']:5.0f} / {v['over100']}"
                  for k, v in summ[name].items()]
         print(f"  {name:8s} mean/med/p90/max/>100  " + "   ".join(cells))

@@ -260,6 +260,13 @@ def test_estimate_rules_on_a_split_posterior():
     me2, _ = E.point_estimate("mean", ll, e, n, temper=2.0)
     w = np.sqrt([0.6, 0.4]) / np.sqrt([0.6, 0.4]).sum()
     assert abs(me2 - 100.0 * w[1]) < 1e-6
+    # auto: the median while most of the exact posterior lies outside the drone box, else the peak
+    out = np.array([False, True, True])
+    assert E.point_estimate("auto", ll, e, n, outside=out, hpd_nats=0.2) == (pe, pn)     # 0.4 outside: peak
+    ae, an = E.point_estimate("auto", np.log([0.4, 0.6, 1e-30]), e, n, outside=out, temper=1.0)
+    assert abs(ae - 100.0) < 0.5 and abs(an) < 0.5                                     # 0.6 outside: median B
+    with pytest.raises(ValueError, match="outside"):
+        E.point_estimate("auto", ll, e, n)
     with pytest.raises(ValueError, match="unknown estimate rule"):
         E.point_estimate("mode", ll, e, n)
     with pytest.raises(ValueError, match="temper"):
@@ -273,13 +280,14 @@ def test_map_estimate_reports_the_expected_error_and_follows_its_rule():
     expected_error_m <= sigma_m (Jensen); each rule's point is the one core/estimate.py gives."""
     from afar_blocks.core import estimate as E
     samples, _ = synthetic(120, seed=9, tx=(130.0, 345.0))
-    for rule in ("peak", "geomedian", "mean"):
+    for rule in ("peak", "geomedian", "mean", "auto"):
         m = make_radio_map("default", {"estimate_rule": rule, "estimate_temper": 2.0})
         m._batch_add(samples)
         est = m.estimate()
         assert 0 < est["expected_error_m"] <= est["sigma_m"] + 1e-9
         ll, _ = m.log_posterior()
-        e, n = E.point_estimate(rule, ll, m.cand_e, m.cand_n, hpd_nats=m.cfg.hpd_nats, temper=2.0)
+        e, n = E.point_estimate(rule, ll, m.cand_e, m.cand_n, hpd_nats=m.cfg.hpd_nats, temper=2.0,
+                                outside=m.outside_drone_box())
         assert abs(est["e_m"] - e) < 1e-9 and abs(est["n_m"] - n) < 1e-9 and est["rule"] == rule
     with pytest.raises(ValueError, match="estimate_rule"):
         make_radio_map("default", {"estimate_rule": "best"})

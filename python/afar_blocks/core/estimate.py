@@ -10,7 +10,8 @@ is chosen on the twin's tuning seeds (README, "The presets").
 - :func:`peak_mean`: the weighted mean over the credible peak (candidates within ``hpd_nats`` of the top).
 - :func:`geometric_median`: Weiszfeld's iteration on the weighted candidates.
 - :func:`expected_error`: E[distance] from a point under a posterior, and the RMS distance (``sigma_m``).
-- :func:`point_estimate`: one of the rules by name.
+- :func:`point_estimate`: one of the rules by name (``auto``: the geomedian only while most of the posterior
+  lies outside the drone box, else the peak).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import math
 
 import numpy as np
 
-RULES = ("peak", "geomedian", "mean")
+RULES = ("peak", "geomedian", "mean", "auto")
 
 
 def weights(ll, temper: float = 1.0) -> np.ndarray:
@@ -72,9 +73,17 @@ def expected_error(w, e, n, ce: float, cn: float) -> tuple[float, float]:
     return float(w @ np.sqrt(d2)), float(math.sqrt(w @ d2))
 
 
-def point_estimate(rule: str, ll, e, n, *, hpd_nats: float = 3.0, temper: float = 1.0) -> tuple[float, float]:
+def point_estimate(rule: str, ll, e, n, *, hpd_nats: float = 3.0, temper: float = 1.0, outside=None,
+                   gate: float = 0.5) -> tuple[float, float]:
     """The point estimate (e, n) of a rule: ``peak`` (:func:`peak_mean`), ``geomedian`` (of the posterior
-    tempered by ``temper``) or ``mean`` (of the same)."""
+    tempered by ``temper``), ``mean`` (of the same), or ``auto``: the geomedian when at least ``gate`` of the
+    exact posterior lies where ``outside`` (a boolean per candidate: beyond the drone box, where the drone
+    cannot fly and the distance is poorly told) is true, else the peak."""
+    if rule == "auto":
+        if outside is None:
+            raise ValueError("the auto rule needs the candidates outside the drone box")
+        share = float(weights(ll) @ np.asarray(outside, bool).ravel())
+        rule = "geomedian" if share >= gate else "peak"
     if rule == "peak":
         return peak_mean(ll, e, n, hpd_nats)
     if rule == "geomedian":

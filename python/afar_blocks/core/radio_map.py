@@ -77,7 +77,7 @@ class MapConfig:
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
     sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
-    estimate_rule: str = "peak"    # "peak" (mean over the credible peak), "geomedian", "mean" (core/estimate.py)
+    estimate_rule: str = "auto"    # "peak" (mean over the credible peak), "geomedian", "mean", "auto" (core/estimate.py)
     estimate_temper: float = 2.0   # the posterior to the power 1/estimate_temper for geomedian / mean
     active_nats: float = 20.0      # bounds are evaluated where the Gaussian part is within this of its top
     refit: bool = False            # refit the hyperparameters (offline replay: at refit_every samples)
@@ -494,7 +494,7 @@ class PhysicsRadioMap:
         ll, beta = self.log_posterior()
         cfg = self.cfg
         e, n = _est.point_estimate(cfg.estimate_rule, ll, self.cand_e, self.cand_n, hpd_nats=cfg.hpd_nats,
-                                   temper=cfg.estimate_temper)
+                                   temper=cfg.estimate_temper, outside=self.outside_drone_box())
         # sigma_m from the tempered posterior: the model is not the world (the pattern, blockage, the
         # exponent's prior), and the exact posterior is then overconfident exactly where it is wrong (a false
         # peak); to the power 1/2 it is calibrated on the twin (afar_bench closed-loop, 100 missions: error >
@@ -510,6 +510,12 @@ class PhysicsRadioMap:
                 "p0_db": float(beta[k, 0]), "exponent": float(beta[k, 1]), "pattern_amp": float(beta[k, 2]),
                 "exponent_sd": float(math.sqrt(max(self._cov[k, 1, 1], 0.0))),
                 "n_measured": self._L.n, "n_bounds": self._B.n, "preset": self.preset}
+
+    def outside_drone_box(self) -> np.ndarray:
+        """True for the candidates outside the drone box (cached: the grid does not change)."""
+        if getattr(self, "_outside", None) is None:
+            self._outside = ~np.asarray(self.field.drone_box.contains(self.cand_lat, self.cand_lon), bool)
+        return self._outside
 
     def particles(self, k: int = 200, temper: float = 1.0):
         """k candidates drawn from the posterior by systematic resampling (deterministic: strata midpoints), so
