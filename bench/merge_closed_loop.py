@@ -14,11 +14,9 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from afar_blocks.apps.bench import _targets, _write_json, closed_markdown, summarize  # noqa: E402
+from afar_blocks.apps.bench import _targets, _write_json, bound_summary, closed_markdown, summarize  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -42,13 +40,7 @@ def main(argv=None) -> int:
     rows = [r for r in rows if r["mission"] in seeds]
     strategies = sorted({r["strategy"] for r in rows})
     summary = summarize([r for r in rows if r["error_m"] is not None], "strategy", marks)
-    bound = {}
-    for mark in marks:
-        b = np.array([r["crlb_m"] for r in rows if r["strategy"] == "default" and r["mark_s"] == mark], float)
-        b = b[np.isfinite(b)]
-        if b.size:
-            bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),
-                                  "p90": float(np.percentile(b, 90))}
+    bound = bound_summary(rows, marks)
     wall = sum(p["wall_s"] for p in parts)
     task_cpu = sum(r["cpu_s"] for r in rows if r.get("cpu_s") is not None and r["mark_s"] == marks[0])
     out = {"kind": "closed-loop", "missions": len(seeds), "seeds": seeds, "strategies": strategies,

@@ -457,13 +457,7 @@ def run_closed_loop(args) -> int:
         iq_rows = [r for s in seeds[: args.iq_subset] for r in _iq_one(s, "default", marks)]
         iq_wall = time.perf_counter() - t1
     summary = summarize([r for r in rows if r["error_m"] is not None], "strategy", marks)
-    bound = {}
-    for mark in marks:
-        b = np.array([r["crlb_m"] for r in rows if r["strategy"] == "default" and r["mark_s"] == mark], float)
-        b = b[np.isfinite(b)]
-        if b.size:
-            bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),
-                                  "p90": float(np.percentile(b, 90))}
+    bound = bound_summary(rows, marks)
     targets = _targets(summary, bound, marks, wall, len(seeds))
     task_cpu = sum(r["cpu_s"] for r in rows if r.get("cpu_s") is not None and r["mark_s"] == marks[0])
     out = {"kind": "closed-loop", "missions": len(seeds), "seeds": seeds, "strategies": strategies,
@@ -487,6 +481,18 @@ def run_closed_loop(args) -> int:
     if not args.quiet:
         print("\n".join(md))
     return 0
+
+
+def bound_summary(rows, marks) -> dict:
+    """{mark: {n, mean, median, p90}} of the Cramér-Rao bound along the default's paths (finite ones)."""
+    bound = {}
+    for mark in marks:
+        b = np.array([r["crlb_m"] for r in rows if r["strategy"] == "default" and r["mark_s"] == mark], float)
+        b = b[np.isfinite(b)]
+        if b.size:
+            bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),
+                                  "p90": float(np.percentile(b, 90))}
+    return bound
 
 
 def _targets(summary, bound, marks, wall, n) -> dict:
