@@ -21,7 +21,7 @@ TX = (205.0, 140.0)   # ENU of a synthetic transmitter inside the drone box
 
 
 def synthetic(n=200, seed=0, tx=TX, sig_s=5.0, corr=60.0, sig_e=4.0, p0=60.0, exponent=2.6, alt=40.0,
-              lawnmower=True, censor_below=None):
+              lawnmower=True, censor_below=None, pattern_amp=1.0):
     """Samples of a drone flying a lawnmower (or random points) over the drone box, drawn from the default
     preset's own model: P0 - 10 n log10 d + pattern + exponential GP shadowing + white noise."""
     rng = np.random.default_rng(seed)
@@ -40,7 +40,7 @@ def synthetic(n=200, seed=0, tx=TX, sig_s=5.0, corr=60.0, sig_e=4.0, p0=60.0, ex
     P = np.c_[e, nn, h]
     D = np.sqrt(((P[:, None] - P[None]) ** 2).sum(-1))
     K = sig_s**2 * np.exp(-D / corr) + 1e-9 * np.eye(n)
-    y = p0 + exponent * u[0] + g[0] + np.linalg.cholesky(K) @ rng.standard_normal(n) + sig_e * rng.standard_normal(n)
+    y = p0 + exponent * u[0] + pattern_amp * g[0] + np.linalg.cholesky(K) @ rng.standard_normal(n) + sig_e * rng.standard_normal(n)
     lat, lon = F.frame.to_latlon(e, nn)
     out = []
     for i in range(n):
@@ -229,6 +229,10 @@ def test_bad_configuration_is_refused():
         make_radio_map("default", {"corr_m": 0})
     with pytest.raises(ValueError, match="pattern"):
         make_radio_map("default", {"pattern": "isotropic"})
+    with pytest.raises(ValueError, match="pattern_hyp"):
+        make_radio_map("default", {"pattern_hyp": [1.0, math.nan]})
+    with pytest.raises(ValueError, match="pattern_hyp_w"):
+        make_radio_map("default", {"pattern_hyp": [1.0, 0.0], "pattern_hyp_w": [1.0]})
 
 
 def test_sigma_m_is_the_tempered_posterior_spread_and_leaves_the_estimate_alone():
@@ -251,3 +255,30 @@ def test_sigma_m_is_the_tempered_posterior_spread_and_leaves_the_estimate_alone(
     assert e2["sigma_m"] > e1["sigma_m"]
     with pytest.raises(ValueError):
         make_radio_map("default", {"sigma_temper": 0.0})
+
+
+def test_pattern_hypotheses_are_a_model_average_that_finds_the_right_one():
+    """pattern_hyp mixes the posterior over pattern amplitudes: per candidate the log of the weighted sum of each
+    hypothesis' marginal likelihood (checked against maps with the amplitude fixed at each), and on data with
+    the null (amplitude 1) or without it (free space, 0) the most probable candidate takes the right one and
+    the estimate is as good as the map that knows it (within 3 x the bound + the 2.5 m grid, as above)."""
+    mix = {"pattern_hyp": [1.0, 0.0], "pattern_hyp_w": [0.7, 0.3], "store_dtype": "float64"}
+    for amp in (1.0, 0.0):
+        samples, (e, n, h, y) = synthetic(250, seed=11, pattern_amp=amp)
+        maps = {k: make_radio_map("default", ov) for k, ov in
+                (("mix", mix), ("a1", {"a0": 1.0, "store_dtype": "float64"}),
+                 ("a0", {"a0": 0.0, "store_dtype": "float64"}))}
+        for m in maps.values():
+            m._batch_add(samples)
+        l1, _ = maps["a1"].log_posterior()
+        l0, _ = maps["a0"].log_posterior()
+        lm, beta = maps["mix"].log_posterior()
+        want = np.logaddexp(l1 + math.log(0.7), l0 + math.log(0.3))
+        assert np.allclose(lm - lm.max(), want - want.max(), atol=1e-6)
+        est = maps["mix"].estimate()
+        assert est["pattern_amp"] == amp
+        te, tn = TX
+        crlb = position_crlb(e, n, h, te, tn, exponent=2.6, sigma_s_db=5.0, corr_m=60.0, sigma_w_db=4.0,
+                             pattern=AFAR_PATTERN if amp else None, tx_h=1.5)
+        assert math.hypot(est["e_m"] - te, est["n_m"] - tn) <= 3 * crlb + 2.5
+

@@ -72,6 +72,8 @@ class MapConfig:
     a0: float = 1.0
     a_sd: float = 0.0              # 0: the pattern amplitude is fixed at a0
     a_lim: tuple = (0.0, 4.0)
+    pattern_hyp: tuple = ()        # amplitude hypotheses (e.g. (1, 0): the pattern, or none), mixed per candidate
+    pattern_hyp_w: tuple = ()      # their prior weights (default: equal)
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
     sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
@@ -105,6 +107,12 @@ class MapConfig:
             raise ValueError("n_sd must be positive")
         if self.a_sd < 0:
             raise ValueError("a_sd must be >= 0")
+        hyp = tuple(self.pattern_hyp)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in hyp):
+            raise ValueError(f"pattern_hyp must be finite amplitudes, got {self.pattern_hyp!r}")
+        w = tuple(self.pattern_hyp_w)
+        if w and (len(w) != len(hyp) or not all(isinstance(v, (int, float)) and v > 0 for v in w)):
+            raise ValueError("pattern_hyp_w must give one positive weight per pattern_hyp")
         if self.store_dtype not in ("float32", "float64"):
             raise ValueError("store_dtype must be 'float32' or 'float64'")
 
@@ -368,14 +376,12 @@ class PhysicsRadioMap:
         self._Bw = 1.0 / R.sum(1)
 
     # ------------------------------------------------------------------ posterior
-    def _linear_posterior(self):
-        """Per candidate: Gaussian-part log marginal likelihood, posterior mean and variances of (P0, n, a)."""
+    def _normal_equations(self):
+        """Per candidate: S = X^T K^-1 X (C x 3 x 3) and X^T K^-1 y (C x 3), from the running sums."""
         st = self._st
         C = self.cand_e.size
-        m0, m1, m2 = self._m
-        oo = np.full(C, st["oo"])
         S = np.empty((C, 3, 3))
-        S[:, 0, 0] = oo
+        S[:, 0, 0] = st["oo"]
         S[:, 0, 1] = S[:, 1, 0] = st["ou"]
         S[:, 0, 2] = S[:, 2, 0] = st["og"]
         S[:, 1, 1] = st["uu"]
@@ -385,7 +391,15 @@ class PhysicsRadioMap:
         bx[:, 0] = st["yo"]
         bx[:, 1] = st["yu"]
         bx[:, 2] = st["yg"]
-        mvec = self._m
+        return S, bx
+
+    def _linear_posterior(self, mvec=None, normal=None):
+        """Per candidate: Gaussian-part log marginal likelihood, posterior mean and variances of (P0, n, a), for
+        the prior means mvec (default the configured ones); ``normal``: :meth:`_normal_equations` if known."""
+        st = self._st
+        C = self.cand_e.size
+        mvec = self._m if mvec is None else np.asarray(mvec, float)
+        S, bx = self._normal_equations() if normal is None else normal
         # residual r = y - X m; b = X^T K^-1 r, rr = r^T K^-1 r
         b = bx - S @ mvec
         rr = st["yy"] - 2.0 * (bx @ mvec) + ((S @ mvec) * mvec).sum(1)
@@ -460,7 +474,34 @@ class PhysicsRadioMap:
             self._cov[:, 2, 2] = self.cfg.a_sd ** 2
             self._cache = (ll, beta)
             return self._cache
-        llg, beta, self._cov = self._linear_posterior()
+        hyp = tuple(self.cfg.pattern_hyp) or (float(self._m[2]),)
+        w = np.asarray(self.cfg.pattern_hyp_w or [1.0] * len(hyp), float)
+        lw = np.log(w / w.sum())
+        best = None
+        normal = self._normal_equations()
+        for a, lwa in zip(hyp, lw):
+            mvec = self._m.copy()
+            mvec[2] = a
+            ll, beta, cov = self._hyp_posterior(mvec, normal)
+            ll = ll + lwa
+            if best is None:
+                best = [ll, beta, cov, ll.copy()]
+            else:
+                tot = np.logaddexp(best[3], ll)
+                take = ll > best[0]       # the coefficients of each candidate's most probable hypothesis
+                best[0] = np.where(take, ll, best[0])
+                best[1][take] = beta[take]
+                best[2][take] = cov[take]
+                best[3] = tot
+        ll, beta, self._cov = best[3], best[1], best[2]
+        self._cache = (ll, beta)
+        return self._cache
+
+    def _hyp_posterior(self, mvec, normal=None):
+        """log_posterior's work for one set of prior means (one pattern hypothesis): the Gaussian part and the
+        bounds."""
+        C = self.cand_e.size
+        llg, beta, cov = self._linear_posterior(mvec, normal)
         ll = llg.copy()
         if self._B.n:
             top = llg.max()
@@ -470,8 +511,7 @@ class PhysicsRadioMap:
             if (ll[idx].max() < top - self.cfg.active_nats + 10.0) and idx.size < C:
                 idx = np.arange(C)
                 ll = llg + self._bound_terms(beta, idx)
-        self._cache = (ll, beta)
-        return self._cache
+        return ll, beta, cov
 
     def posterior(self) -> np.ndarray:
         """Posterior probabilities of the candidate positions (sum 1), shaped like the candidate grid."""
