@@ -59,7 +59,7 @@ def test_posterior_equals_a_direct_dense_solve():
     sums) equals scipy's multivariate normal density of y under N(X m, K + X S X^T), up to a constant."""
     samples, (e, n, h, y) = synthetic(40, seed=3, lawnmower=False)
     for a_sd in (0.0, 0.5):
-        cfg = map_config("default", {"p0_sd_db": 30.0, "n_lim": None, "a_lim": None, "a_sd": a_sd})
+        cfg = map_config("default", {"p0_sd_db": 30.0, "n_lim": None, "a_lim": None, "a_sd": a_sd, "hyp": []})
         m = PhysicsRadioMap(cfg)
         for s in samples:
             m.add_sample(s)
@@ -229,10 +229,12 @@ def test_bad_configuration_is_refused():
         make_radio_map("default", {"corr_m": 0})
     with pytest.raises(ValueError, match="pattern"):
         make_radio_map("default", {"pattern": "isotropic"})
-    with pytest.raises(ValueError, match="pattern_hyp"):
-        make_radio_map("default", {"pattern_hyp": [1.0, math.nan]})
-    with pytest.raises(ValueError, match="pattern_hyp_w"):
-        make_radio_map("default", {"pattern_hyp": [1.0, 0.0], "pattern_hyp_w": [1.0]})
+    with pytest.raises(ValueError, match="hyp"):
+        make_radio_map("default", {"hyp": [[1.0, math.nan]]})
+    with pytest.raises(ValueError, match="hyp"):
+        make_radio_map("default", {"hyp": [[1.0, 0.0]]})
+    with pytest.raises(ValueError, match="hyp_w"):
+        make_radio_map("default", {"hyp": [[1, 1], [0, 0.25]], "hyp_w": [1.0]})
 
 
 def test_sigma_m_is_the_tempered_posterior_spread_and_leaves_the_estimate_alone():
@@ -257,28 +259,31 @@ def test_sigma_m_is_the_tempered_posterior_spread_and_leaves_the_estimate_alone(
         make_radio_map("default", {"sigma_temper": 0.0})
 
 
-def test_pattern_hypotheses_are_a_model_average_that_finds_the_right_one():
-    """pattern_hyp mixes the posterior over pattern amplitudes: per candidate the log of the weighted sum of each
-    hypothesis' marginal likelihood (checked against maps with the amplitude fixed at each), and on data with
-    the null (amplitude 1) or without it (free space, 0) the most probable candidate takes the right one and
-    the estimate is as good as the map that knows it (within 3 x the bound + the 2.5 m grid, as above)."""
-    mix = {"pattern_hyp": [1.0, 0.0], "pattern_hyp_w": [0.7, 0.3], "store_dtype": "float64"}
-    for amp in (1.0, 0.0):
-        samples, (e, n, h, y) = synthetic(250, seed=11, pattern_amp=amp)
-        maps = {k: make_radio_map("default", ov) for k, ov in
-                (("mix", mix), ("a1", {"a0": 1.0, "store_dtype": "float64"}),
-                 ("a0", {"a0": 0.0, "store_dtype": "float64"}))}
+def test_model_hypotheses_are_an_average_that_finds_the_right_world():
+    """The default mixes two worlds per candidate (``hyp``): the calibrated one (the AFAR pattern's null,
+    shadowing 5 dB + 4 dB white) and a clean one (no null, both spreads x 0.25). The mixture is the log of the
+    weighted sum of each hypothesis' marginal likelihood (checked against maps holding one each); on data drawn
+    from either world the most probable candidate takes that world, and the estimate is within 3 x the bound
+    (+ the 2.5 m grid) as for a map that knows it."""
+    for amp, k in ((1.0, 1.0), (0.0, 0.25)):
+        samples, (e, n, h, y) = synthetic(250, seed=11, pattern_amp=amp, sig_s=5.0 * k, sig_e=4.0 * k)
+        maps = {"mix": make_radio_map("default", {"store_dtype": "float64", "hyp_w": [0.7, 0.3]})}
+        for key, pair in (("w1", [1.0, 1.0]), ("w0", [0.0, 0.25])):
+            maps[key] = make_radio_map("default", {"store_dtype": "float64", "hyp": [pair]})
         for m in maps.values():
             m._batch_add(samples)
-        l1, _ = maps["a1"].log_posterior()
-        l0, _ = maps["a0"].log_posterior()
+        l1, _ = maps["w1"].log_posterior()
+        l0, _ = maps["w0"].log_posterior()
         lm, beta = maps["mix"].log_posterior()
         want = np.logaddexp(l1 + math.log(0.7), l0 + math.log(0.3))
         assert np.allclose(lm - lm.max(), want - want.max(), atol=1e-6)
         est = maps["mix"].estimate()
-        assert est["pattern_amp"] == amp
+        assert est["pattern_amp"] == amp and maps["mix"].spread_scale() == k
         te, tn = TX
-        crlb = position_crlb(e, n, h, te, tn, exponent=2.6, sigma_s_db=5.0, corr_m=60.0, sigma_w_db=4.0,
+        crlb = position_crlb(e, n, h, te, tn, exponent=2.6, sigma_s_db=5.0 * k, corr_m=60.0, sigma_w_db=4.0 * k,
                              pattern=AFAR_PATTERN if amp else None, tx_h=1.5)
-        assert math.hypot(est["e_m"] - te, est["n_m"] - tn) <= 3 * crlb + 2.5
-
+        assert math.hypot(est["e_m"] - te, est["n_m"] - tn) <= 3 * crlb + 2.5, (amp, est, crlb)
+        # the kriged power map's spread follows the world: x k against the calibrated world's
+        _, sd = maps["mix"].predict("drone")
+        _, sd1 = maps["w1"].predict("drone")
+        assert np.allclose(sd, k * sd1)

@@ -72,8 +72,10 @@ class MapConfig:
     a0: float = 1.0
     a_sd: float = 0.0              # 0: the pattern amplitude is fixed at a0
     a_lim: tuple = (0.0, 4.0)
-    pattern_hyp: tuple = ()        # amplitude hypotheses (e.g. (1, 0): the pattern, or none), mixed per candidate
-    pattern_hyp_w: tuple = ()      # their prior weights (default: equal)
+    # model hypotheses mixed per candidate: (pattern amplitude, factor on both sig_s and sig_e) pairs, e.g.
+    # ((1, 1), (0, 0.25)): the calibrated AFAR world, or a clean one without the null; () = ((a0, 1),)
+    hyp: tuple = ((1.0, 1.0), (0.0, 0.25))
+    hyp_w: tuple = ()              # their prior weights (default: equal)
     censor_eps: float = 0.1
     hpd_nats: float = 3.0
     sigma_temper: float = 2.0      # sigma_m is the RMS spread of the posterior to the power 1/sigma_temper
@@ -107,12 +109,14 @@ class MapConfig:
             raise ValueError("n_sd must be positive")
         if self.a_sd < 0:
             raise ValueError("a_sd must be >= 0")
-        hyp = tuple(self.pattern_hyp)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in hyp):
-            raise ValueError(f"pattern_hyp must be finite amplitudes, got {self.pattern_hyp!r}")
-        w = tuple(self.pattern_hyp_w)
+        hyp = tuple(tuple(h) if isinstance(h, (list, tuple)) else (h,) for h in self.hyp)
+        object.__setattr__(self, "hyp", hyp)
+        if not all(len(h) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in h) and h[1] > 0
+                   for h in hyp):
+            raise ValueError(f"hyp must be (pattern amplitude, spread factor > 0) pairs, got {self.hyp!r}")
+        w = tuple(self.hyp_w)
         if w and (len(w) != len(hyp) or not all(isinstance(v, (int, float)) and v > 0 for v in w)):
-            raise ValueError("pattern_hyp_w must give one positive weight per pattern_hyp")
+            raise ValueError("hyp_w must give one positive weight per hyp")
         if self.store_dtype not in ("float32", "float64"):
             raise ValueError("store_dtype must be 'float32' or 'float64'")
 
@@ -393,39 +397,45 @@ class PhysicsRadioMap:
         bx[:, 2] = st["yg"]
         return S, bx
 
-    def _linear_posterior(self, mvec=None, normal=None):
+    def _linear_posterior(self, mvec=None, normal=None, scale: float = 1.0):
         """Per candidate: Gaussian-part log marginal likelihood, posterior mean and variances of (P0, n, a), for
-        the prior means mvec (default the configured ones); ``normal``: :meth:`_normal_equations` if known."""
+        the prior means mvec (default the configured ones) and the shadowing and white spreads both multiplied
+        by ``scale`` (K -> scale^2 K: every whitened sum is divided by scale^2 and log det K grows by
+        2 n log scale, so a scale costs no new factorisation); ``normal``: :meth:`_normal_equations` if known."""
         st = self._st
         C = self.cand_e.size
         mvec = self._m if mvec is None else np.asarray(mvec, float)
-        S, bx = self._normal_equations() if normal is None else normal
-        # residual r = y - X m; b = X^T K^-1 r, rr = r^T K^-1 r
-        b = bx - S @ mvec
-        rr = st["yy"] - 2.0 * (bx @ mvec) + ((S @ mvec) * mvec).sum(1)
+        q = 1.0 / (scale * scale)
         free = np.flatnonzero(self._free)
         beta = np.tile(mvec, (C, 1))
         cov = np.zeros((C, 3, 3))
-        if free.size == 2:
-            # (P0, n) free, the pattern amplitude fixed (the default): 2 x 2 in closed form
-            i, j = free
-            a = S[:, i, i] + self._lam[i]
-            bb = S[:, i, j]
-            c = S[:, j, j] + self._lam[j]
-            b1, b2 = b[:, i], b[:, j]
-            l11 = np.sqrt(a)
+        if free.size == 2 and free[0] == 0 and free[1] == 1:
+            # (P0, n) free, the pattern amplitude fixed (the default): 2 x 2 in closed form from the sums
+            # (no C x 3 x 3 arrays). r = y - X m; b = X^T K^-1 r; rr = r^T K^-1 r
+            m1, m2 = float(mvec[1]), float(mvec[2])
+            b1 = q * (st["yo"] - st["ou"] * m1 - st["og"] * m2)
+            b2 = q * (st["yu"] - st["uu"] * m1 - st["ug"] * m2)
+            rr = q * (st["yy"] - 2.0 * (st["yu"] * m1 + st["yg"] * m2)
+                      + st["uu"] * m1 * m1 + 2.0 * st["ug"] * m1 * m2 + st["gg"] * m2 * m2)
+            a = q * st["oo"] + self._lam[0]
+            bb = q * st["ou"]
+            c = q * st["uu"] + self._lam[1]
+            l11 = math.sqrt(a)
             l21 = bb / l11
             l22 = np.sqrt(c - l21 * l21)
             z1 = b1 / l11
             z2 = (b2 - l21 * z1) / l22
-            ll = -0.5 * (rr - z1 * z1 - z2 * z2) - np.log(l11) - np.log(l22)
+            ll = -0.5 * (rr - z1 * z1 - z2 * z2) - math.log(l11) - np.log(l22)
             det = a * c - bb * bb
-            cov[:, i, i], cov[:, j, j] = c / det, a / det
-            cov[:, i, j] = cov[:, j, i] = -bb / det
-            beta[:, i] += (c * b1 - bb * b2) / det
-            beta[:, j] += (a * b2 - bb * b1) / det
+            cov[:, 0, 0], cov[:, 1, 1] = c / det, a / det
+            cov[:, 0, 1] = cov[:, 1, 0] = -bb / det
+            beta[:, 0] += (c * b1 - bb * b2) / det
+            beta[:, 1] += (a * b2 - bb * b1) / det
         else:
-            A = S[:, free][:, :, free] + np.diag(self._lam[free])
+            S, bx = self._normal_equations() if normal is None else normal
+            b = q * (bx - S @ mvec)
+            rr = q * (st["yy"] - 2.0 * (bx @ mvec) + ((S @ mvec) * mvec).sum(1))
+            A = q * S[:, free][:, :, free] + np.diag(self._lam[free])
             bf = b[:, free]
             Lc = np.linalg.cholesky(A)
             z = np.linalg.solve(Lc, bf[..., None])[..., 0]
@@ -433,6 +443,8 @@ class PhysicsRadioMap:
             Ainv = np.linalg.inv(A)
             beta[:, free] += (Ainv @ bf[..., None])[..., 0]
             cov[np.ix_(np.arange(C), free, free)] = Ainv
+        if scale != 1.0:
+            ll = ll - self._L.n * math.log(scale)
         var = np.diagonal(cov, axis1=1, axis2=2)
         # truncated priors: log P(coefficient within its limits | data, c)
         for j, lim in ((1, self.cfg.n_lim), (2, self.cfg.a_lim)):
@@ -443,14 +455,15 @@ class PhysicsRadioMap:
             ll = ll + np.log(np.maximum(p, 1e-300))
         return ll, beta, cov
 
-    def _bound_terms(self, beta, idx):
-        """Sum over bounded samples of the weighted probit log-likelihood, for candidates idx."""
+    def _bound_terms(self, beta, idx, scale: float = 1.0):
+        """Sum over bounded samples of the weighted probit log-likelihood, for candidates idx (the spreads
+        multiplied by ``scale``)."""
         if self._B.n == 0:
             return np.zeros(idx.size)
         U = self._Bu.v[:, idx]
         G = self._Bg.v[:, idx]
         mu = beta[idx, 0][None, :] + beta[idx, 1][None, :] * U + beta[idx, 2][None, :] * G
-        s = math.hypot(self.hyper["sig_s_db"], self.hyper["sig_e_db"])
+        s = scale * math.hypot(self.hyper["sig_s_db"], self.hyper["sig_e_db"])
         sign = np.asarray(self._Bs)[:, None]
         zz = sign * (np.asarray(self._Bv)[:, None] - mu) / s
         eps = self.cfg.censor_eps
@@ -474,43 +487,59 @@ class PhysicsRadioMap:
             self._cov[:, 2, 2] = self.cfg.a_sd ** 2
             self._cache = (ll, beta)
             return self._cache
-        hyp = tuple(self.cfg.pattern_hyp) or (float(self._m[2]),)
-        w = np.asarray(self.cfg.pattern_hyp_w or [1.0] * len(hyp), float)
-        lw = np.log(w / w.sum())
-        best = None
-        normal = self._normal_equations()
-        for a, lwa in zip(hyp, lw):
+        # hypotheses (pattern amplitude, spread factor), mixed per candidate with their prior weights
+        pairs = self.cfg.hyp or ((float(self._m[2]), 1.0),)
+        w = np.asarray(self.cfg.hyp_w or [1.0] * len(pairs), float)
+        hyps = [(float(a), float(k), math.log(x)) for (a, k), x in zip(pairs, w / w.sum())]
+        normal = self._normal_equations() if not (self._free[0] and self._free[1] and not self._free[2]) else None
+        best = tot = None
+        for h, (a, k, lw) in enumerate(hyps):
             mvec = self._m.copy()
             mvec[2] = a
-            ll, beta, cov = self._hyp_posterior(mvec, normal)
-            ll = ll + lwa
+            ll, beta, cov = self._hyp_posterior(mvec, normal, k)
+            ll += lw
             if best is None:
-                best = [ll, beta, cov, ll.copy()]
+                best, tot = [ll, beta, cov, (a, k)], ll.copy()
+                if len(hyps) > 1:
+                    self._hyp_best = np.zeros(C, np.intp)
             else:
-                tot = np.logaddexp(best[3], ll)
-                take = ll > best[0]       # the coefficients of each candidate's most probable hypothesis
-                best[0] = np.where(take, ll, best[0])
+                tot = np.logaddexp(tot, ll)
+                take = np.flatnonzero(ll > best[0])   # the coefficients of each candidate's most probable one
+                best[0][take] = ll[take]
                 best[1][take] = beta[take]
                 best[2][take] = cov[take]
-                best[3] = tot
-        ll, beta, self._cov = best[3], best[1], best[2]
+                self._hyp_best[take] = h
+        if len(hyps) == 1:
+            self._hyp_best = None
+        self._hyps = hyps
+        ll, beta, self._cov = tot, best[1], best[2]
         self._cache = (ll, beta)
         return self._cache
 
-    def _hyp_posterior(self, mvec, normal=None):
-        """log_posterior's work for one set of prior means (one pattern hypothesis): the Gaussian part and the
+    def spread_scale(self) -> float:
+        """The spread factor of the most probable candidate's hypothesis (``hyp``): the kriged power maps'
+        variances scale with it (their means do not: the kriging weights ignore a common factor on K)."""
+        if self._L.n == 0:
+            return 1.0
+        ll, _ = self.log_posterior()
+        if self._hyp_best is None:
+            return self._hyps[0][1]
+        return self._hyps[int(self._hyp_best[int(np.argmax(ll))])][1]
+
+    def _hyp_posterior(self, mvec, normal=None, scale: float = 1.0):
+        """log_posterior's work for one hypothesis (prior means, spread scale): the Gaussian part and the
         bounds."""
         C = self.cand_e.size
-        llg, beta, cov = self._linear_posterior(mvec, normal)
+        llg, beta, cov = self._linear_posterior(mvec, normal, scale)
         ll = llg.copy()
         if self._B.n:
             top = llg.max()
             idx = np.flatnonzero(llg >= top - self.cfg.active_nats)
-            lb = self._bound_terms(beta, idx)
+            lb = self._bound_terms(beta, idx, scale)
             ll[idx] = llg[idx] + lb
             if (ll[idx].max() < top - self.cfg.active_nats + 10.0) and idx.size < C:
                 idx = np.arange(C)
-                ll = llg + self._bound_terms(beta, idx)
+                ll = llg + self._bound_terms(beta, idx, scale)
         return ll, beta, cov
 
     def posterior(self) -> np.ndarray:
@@ -582,7 +611,7 @@ class PhysicsRadioMap:
         mean = beta[c, 0] + beta[c, 1] * u[0] + beta[c, 2] * g[0]
         rt = self._whitened_residual(c, beta[c])
         mu = mean + self._Wv[view].v.T @ rt
-        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view], 0.0) + h["sig_e_db"] ** 2
+        var = self.spread_scale() ** 2 * (np.maximum(h["sig_s_db"] ** 2 - self._w2[view], 0.0) + h["sig_e_db"] ** 2)
         return mu.reshape(shape), np.sqrt(var).reshape(shape)
 
     def predict_particles(self, pe, pn, alt_m, parts):
@@ -602,7 +631,7 @@ class PhysicsRadioMap:
         Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
               - self._Ut.v[:, parts["idx"]] * b[:, 1][None, :] - self._Gt.v[:, parts["idx"]] * b[:, 2][None, :])
         mean = mean + (W.T @ Rt).T
-        var = np.maximum(h["sig_s_db"] ** 2 - (W * W).sum(0), 0.0) + h["sig_e_db"] ** 2
+        var = self.spread_scale() ** 2 * (np.maximum(h["sig_s_db"] ** 2 - (W * W).sum(0), 0.0) + h["sig_e_db"] ** 2)
         return mean, var
 
     def predict_particles_view(self, view, alt_m, parts, nodes=None):
@@ -627,7 +656,7 @@ class PhysicsRadioMap:
         Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
               - self._Ut.v[:, idx] * b[:, 1][None, :] - self._Gt.v[:, idx] * b[:, 2][None, :])
         mean = mean + Rt.T @ self._Wv[view].v[:, nodes]
-        var = np.maximum(h["sig_s_db"] ** 2 - self._w2[view][nodes], 0.0) + h["sig_e_db"] ** 2
+        var = self.spread_scale() ** 2 * (np.maximum(h["sig_s_db"] ** 2 - self._w2[view][nodes], 0.0) + h["sig_e_db"] ** 2)
         return mean, np.maximum(coef_var, 0.0), var
 
     # ------------------------------------------------------------------ hyperparameters
