@@ -22,6 +22,11 @@ Default preset (:class:`PhysicsRadioMap`): the posterior of the transmitter posi
   ``log((1 - eps) Phi(z) + eps)`` at each candidate's posterior coefficients, with the shadowing's marginal
   spread and a weight 1 / (number of correlated bounds around) so that a long censored leg counts as the few
   independent facts it holds; ``eps`` is the chance of a loss that distance does not explain (a deep fade).
+- Model worlds (``hyp``): (pattern amplitude, factor on both spreads) pairs, default ``(1, 1)`` (the
+  calibrated AFAR world) and ``(0, 0.25)`` (no null, little shadowing: free space with a clipping receiver);
+  each candidate's likelihood is the weighted sum over the worlds (a common factor k on the spreads divides
+  every whitened sum by k^2 and adds n log k: no new factorisation), its coefficients the most probable
+  world's, and the kriged variances follow the MAP candidate's world (:meth:`PhysicsRadioMap.spread_scale`).
 - The estimate is the posterior mean over the credible peak (candidates within ``hpd_nats`` of the maximum);
   ``sigma_m`` is the root-mean-square distance of the whole posterior, tempered (``sigma_temper``), from it. It may lie outside the drone box.
 
@@ -656,7 +661,8 @@ class PhysicsRadioMap:
         Rt = (np.asarray(self._yt)[:, None] - np.asarray(self._ot)[:, None] * b[:, 0][None, :]
               - self._Ut.v[:, idx] * b[:, 1][None, :] - self._Gt.v[:, idx] * b[:, 2][None, :])
         mean = mean + Rt.T @ self._Wv[view].v[:, nodes]
-        var = self.spread_scale() ** 2 * (np.maximum(h["sig_s_db"] ** 2 - self._w2[view][nodes], 0.0) + h["sig_e_db"] ** 2)
+        var = self.spread_scale() ** 2 * (np.maximum(h["sig_s_db"] ** 2 - self._w2[view][nodes], 0.0)
+                                          + h["sig_e_db"] ** 2)
         return mean, np.maximum(coef_var, 0.0), var
 
     # ------------------------------------------------------------------ hyperparameters
