@@ -675,7 +675,9 @@ class PhysicsRadioMap:
         P = self._P.v.copy()
         u, g = features([self.cand_e[c]], [self.cand_n[c]], P[:, 0], P[:, 1], P[:, 2], self.pattern,
                         self.cfg.tx_h_m)
-        return dict(P=P, y=np.asarray(self._y, float).copy(), u=u[0], g=g[0], n_added=self.n_added)
+        h = self._hyps[int(self._hyp_best[c])] if self._hyp_best is not None else self._hyps[0]
+        return dict(P=P, y=np.asarray(self._y, float).copy(), u=u[0], g=g[0], n_added=self.n_added,
+                    amp=float(h[0]), scale=float(h[1]))
 
     def fit_hyper(self, data) -> dict:
         """Type-II maximum likelihood of (sig_s, corr_m, sig_e) at the current estimate, with a log-normal
@@ -687,11 +689,16 @@ class PhysicsRadioMap:
         P, y = data["P"], data["y"]
         X = np.c_[np.ones(y.size), data["u"], data["g"]]
         free = np.flatnonzero(self._free)
-        r0 = y - X @ self._m
+        # in the MAP candidate's world (hyp): its pattern amplitude, and its spreads (the configured ones times
+        # its factor k); the fitted spreads are stored divided by k, so every world keeps its own ratio
+        mvec = self._m.copy()
+        mvec[2] = data.get("amp", mvec[2])
+        kw = float(data.get("scale", 1.0))
+        r0 = y - X @ mvec
         Xf = X[:, free]
         lam = np.diag(self._lam[free])
         D = np.sqrt(np.maximum(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1), 0.0))
-        prior_mu = np.log([cfg.sig_s_db, cfg.corr_m, cfg.sig_e_db])
+        prior_mu = np.log([cfg.sig_s_db * kw, cfg.corr_m, cfg.sig_e_db * kw])
         eye = np.eye(y.size)
 
         def nll(th):
@@ -710,7 +717,7 @@ class PhysicsRadioMap:
             val = 0.5 * (rt @ rt - z @ z) + np.log(np.diag(L)).sum() + np.log(np.diag(La)).sum()
             return val + 0.5 * np.sum(((th - prior_mu) / cfg.hyper_prior_sd) ** 2)
 
-        cur = np.log([self.hyper["sig_s_db"], self.hyper["corr_m"], self.hyper["sig_e_db"]])
+        cur = np.log([self.hyper["sig_s_db"] * kw, self.hyper["corr_m"], self.hyper["sig_e_db"] * kw])
         bounds = [(math.log(0.3), math.log(20.0)), (math.log(2.0), math.log(400.0)), (math.log(0.1), math.log(15.0))]
         if cfg.refit_params == "scale":
             # one log-scale k on both spreads: th = prior_mu + (k, 0, k)
@@ -729,7 +736,7 @@ class PhysicsRadioMap:
         else:
             raise ValueError(f"refit_params must be 'scale' or 'all', got {cfg.refit_params!r}")
         s, l, e = np.exp(th)
-        return dict(sig_s_db=float(s), corr_m=float(l), sig_e_db=float(e))
+        return dict(sig_s_db=float(s / kw), corr_m=float(l), sig_e_db=float(e / kw))
 
     def rebuilt(self, hyper: dict, samples=None) -> "PhysicsRadioMap":
         """A new map with these hyperparameters holding the same samples (batch build)."""
