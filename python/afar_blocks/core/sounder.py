@@ -18,16 +18,19 @@ integration over the whole 32.76 ms period is kept) is a shift of X, multiplied 
 the pilot's band only and inverse transformed at a small size (8192 points: lags 8 samples apart, half a chip), in
 place, eight hypotheses per batch; the mean power of each row comes from Parseval. The +-``max_cfo_hz`` range is
 split into sub-ranges searched one per window, starting at the last known offset and alternating right and left of
-it. After a reset, the start-up search takes ``acq_start_bins_per_period`` (160) hypotheses per window, a sweep of
-+-12 kHz in 5 windows, for ``acq_start_sweeps`` (2) sweeps; then, the pilot being absent, the steady search takes
-``acq_bins_per_period`` (16): what one core affords at 10x real time for as long as the pilot stays away (a sweep
-in 51 windows, 1.7 s). A sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period
-into sub-periods would not make it cheaper (the code spans the whole period, so each sub-period still needs all
-8192 lags, and the fewer carrier hypotheses are paid back in sub-periods). Once a lock was had, the known offset's
+it (``acq_bins_per_period``, 16, per window: a sweep of +-12 kHz in 51 windows, 1.7 s, at full sensitivity). A
+sweep costs about 790 inverse FFTs of 8192 points however it is cut: splitting the period into sub-periods would
+not make it cheaper (the code spans the whole period, so each sub-period still needs all 8192 lags, and the fewer
+carrier hypotheses are paid back in sub-periods): the cells cost what they cost, so a faster search must look at
+fewer or cheaper cells. After a reset, the start-up search (``acq_start_windows``, 6) takes one window of that
+sweep in three; the two others scan for a strong pilot, the inner (+-6 kHz) then the outer half of the 789
+carrier hypotheses at once on the centre of the band only (``strong_band_bins``, 128 bins, 1/32 of the matched filter's
+energy: cells 1/32 the price, 15 dB less sensitive), which finds a pilot present from the start at Ec/N0 >=
+about -3 dB on the 2nd or 3rd window wherever its carrier is; a weaker one is found by the sweep (near the last known carrier within two windows, elsewhere when
+the sweep gets there). Then the sweep starts again from the centre. Once a lock was had, the known offset's
 own sub-range is searched every other window, so a pilot back after a fade is found again within two windows. A
 peak at the edge of a sub-range (a strong signal's leakage) extends the search to the neighbour on the same
-window. About 1.3e5 cells are searched per window (1.3e6 at start-up), so noise alone peaks near 10.7 dB (11.6)
-above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
+window. About 1.3e5 cells are searched per window, so noise alone peaks near 10.7 dB above the mean correlation power: the few strongest cells above 10.5 dB are candidates. The best one, if above 12
 dB, is refined by a tracking step and believed at once if its refined post-correlation SNR clears 15 dB (noise
 never does); the others, and it otherwise, are verified on the next window, on independent data: first on their
 own 45 cells of that window's search grid (8 dB; noise passes about once in 12 windows), then by a tracking step
@@ -84,6 +87,7 @@ import math
 import numpy as np
 import scipy.fft as sfft
 
+from .fftplan import Plan
 from .messages import KEYS
 from .waveform import AFAR_PILOT, PilotSpec
 
@@ -98,6 +102,13 @@ def _geom(phase0: float, step: float, n: int, dtype=np.complex128) -> np.ndarray
     hi = np.exp(1j * (phase0 + step * b * np.arange(a))).astype(dtype, copy=False)
     lo = np.exp(1j * step * np.arange(b)).astype(dtype, copy=False)
     return np.multiply.outer(hi, lo).ravel()[:n]
+
+
+def _abs2(F: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """|F|^2 into ``out`` (float32), squaring F's own float view in place (F is scratch: it is destroyed)."""
+    v = F.view(np.float32).reshape(F.shape + (2,))
+    np.multiply(v, v, out=v)
+    return np.add(v[..., 0], v[..., 1], out=out)
 
 
 def _wrap(d: float, period: float) -> float:
@@ -125,7 +136,8 @@ class PnSounder:
     ``acq_threshold_db`` / ``confirm_threshold_db`` / ``strong_threshold_db`` (acquisition: candidate cells,
     their verification on the next window, immediate lock), ``acq_candidates`` (candidates per window),
     ``acq_bins_per_period`` (carrier hypotheses searched per window while acquiring: the cost knob),
-    ``acq_start_bins_per_period`` / ``acq_start_sweeps`` (the faster, costlier search after a reset),
+    ``acq_start_windows`` (windows of the start-up search after a reset), ``strong_band_bins`` /
+    ``strong_threshold_scan_db`` (its strong-pilot scan: sub-band width, threshold over the mean),
     ``max_misses`` (windows without detection before acquiring again), ``track_cfo_hz`` (how far the carrier
     may move between two windows).
 
@@ -139,7 +151,8 @@ class PnSounder:
                  max_bad_fraction: float = 0.01, detect_threshold_db: float = 10.0,
                  acq_threshold_db: float = 10.5, confirm_threshold_db: float = 11.0,
                  strong_threshold_db: float = 15.0, acq_candidates: int = 3,
-                 acq_bins_per_period: int = 16, acq_start_bins_per_period: int = 160, acq_start_sweeps: int = 2,
+                 acq_bins_per_period: int = 16, acq_start_windows: int = 6, strong_band_bins: int = 128,
+                 strong_threshold_scan_db: float = 13.5,
                  max_misses: int = 4, track_cfo_hz: float = 100.0):
         if not isinstance(spec, PilotSpec):
             raise TypeError(f"spec must be a PilotSpec, got {type(spec).__name__}")
@@ -147,9 +160,10 @@ class PnSounder:
             raise ValueError(f"max_cfo_hz must be in [0, samp_rate/4), got {max_cfo_hz}")
         if not 0 <= max_bad_fraction < 0.5:
             raise ValueError(f"max_bad_fraction must be in [0, 0.5), got {max_bad_fraction}")
-        if acq_bins_per_period < 1 or acq_start_bins_per_period < 1 or acq_start_sweeps < 0 or max_misses < 0:
-            raise ValueError("acq_bins_per_period and acq_start_bins_per_period must be >= 1, "
-                             "acq_start_sweeps and max_misses >= 0")
+        if acq_bins_per_period < 1 or acq_start_windows < 0 or max_misses < 0:
+            raise ValueError("acq_bins_per_period must be >= 1, acq_start_windows and max_misses >= 0")
+        if not 16 <= strong_band_bins <= 2048:
+            raise ValueError(f"strong_band_bins must be in [16, 2048], got {strong_band_bins}")
         self.spec = spec
         self.rx_gain_db = float(rx_gain_db)
         self.max_cfo_hz = float(max_cfo_hz)
@@ -163,8 +177,8 @@ class PnSounder:
         self.strong_threshold_db = float(strong_threshold_db)
         self.acq_candidates = int(acq_candidates)
         self.acq_bins_per_period = int(acq_bins_per_period)
-        self.acq_start_bins_per_period = int(acq_start_bins_per_period)
-        self.acq_start_sweeps = int(acq_start_sweeps)
+        self._start_windows = int(acq_start_windows)
+        self.strong_scan_threshold = 10.0 ** (strong_threshold_scan_db / 10.0)
         self.max_misses = int(max_misses)
         self.track_cfo_hz = float(track_cfo_hz)
         self.track_radius = 2.0  # samples: how far the code phase may stray from its prediction while tracking
@@ -191,12 +205,12 @@ class PnSounder:
         self.Qc_band64 = self.Qc_band.astype(np.complex64)
         self._Q2_band = (np.abs(self.Qc_band) ** 2).astype(np.float32)
         self.omega = _TWO_PI * self.band_f / L  # rad per sample of lag
-        # folding the band modulo the number of chips (for the 1 sample/chip correlation)
-        fold = self.band_f % N
-        self._fold_a = slice(0, min(N, self.W))
-        self._fold_b = slice(min(N, self.W), self.W)
-        self._fold_ia = fold[self._fold_a]
-        self._fold_ib = fold[self._fold_b]
+        # folding the band modulo the number of chips (for the 1 sample/chip correlation), as a reshape: the band
+        # placed at its first bin's position modulo N in rows of N, summed
+        self._fold_o = int(self.band_f[0] % N)
+        self._fold_rows = -(-(self._fold_o + self.W) // N)
+        # the N-point inverse transforms of folded bands (complex128: the readings' precision), 1, 2 or 4 at once
+        self._ifft_n = {k: Plan((k, N), inverse=True, inplace=True, dtype=np.complex128) for k in (1, 2, 4)}
         # acquisition: lags on an M-point grid (M >= band width)
         self.M = sfft.next_fast_len(self.W)
         self.acq_lag_step = L / self.M
@@ -212,12 +226,27 @@ class PnSounder:
         self._pgram: dict = {}
         self._derivw = np.stack([np.ones(self.W), 1j * self.omega, -(self.omega ** 2)]).T / L  # r, r', r''
         self._blk = L // nb
-        self._buf = np.empty(L, np.complex64)  # scratch for one window
+        # planned transforms over buffers of their own (core.fftplan: FFTW when installed): the tracking step's
+        # window (its input buffer is the step's scratch), the search's window, the search's batched inverse
+        self._fft_trk = Plan(L)
+        self._buf = self._fft_trk.inp  # scratch for one window
+        self._fft_acq = Plan(L)
+        self._ifft_acq = Plan((self._CHUNK, self.M), inverse=True, inplace=True)
         # search scratch, reused (fresh megabyte arrays per call cost as much as the transforms on a busy machine)
-        self._bbuf = np.empty((self._CHUNK, self.M), np.complex64)
-        self._tbuf = np.empty((self._CHUNK, self.M), np.float32)
+        self._bbuf = self._ifft_acq.inp
         self._pbuf = np.empty((self._CHUNK, self.M), np.float32)
         self._xc_half = self.bh + self.max_bin + 2
+        # the start-up's strong-pilot scan: the whole carrier range at once, on the centre of the band only
+        hs = min(int(strong_band_bins) // 2, bh)
+        self._s_half = hs
+        self._s_M = 2 * (2 * hs)  # lags at twice the rate the sub-band needs (a grid loss of <= 0.9 dB)
+        qs = self.Qc_band[bh - hs:bh + hs]  # bins -hs..hs-1
+        self._s_Q = qs.astype(np.complex64)
+        self._s_Q2 = (np.abs(qs) ** 2).astype(np.float32)
+        self._s_H = 2 * self.max_bin + 1
+        H = 2 * self.max_bin + 1
+        self._s_ifft = Plan((H, self._s_M), inverse=True, inplace=True)
+        self._s_p = np.zeros((H, self._s_M), np.float32)
         # clean correlation energy within +-2 chips at 2 samples per chip, relative to the peak^2
         self._mp_half = 4  # +-2 chips at 2 per chip
         c2 = self._corr2(Q[self.band_idx] * self.Qc_band, 0.0)
@@ -235,6 +264,7 @@ class PnSounder:
         self.last_delay = 0.0
         self._acq_queue: list[tuple[int, int]] = []
         self._acq_windows = 0  # windows searched since the reset
+        self._steady = False  # the steady search has begun (its sweep restarted from the centre)
         self._acq_h = 0  # hypotheses per window of the current queue
         self._pending: list[tuple[float, float]] = []
         self.periods = 0
@@ -268,10 +298,10 @@ class PnSounder:
 
     @property
     def acq_start_windows(self) -> int:
-        """Windows of the start-up search after a reset, before any lock: ``acq_start_sweeps`` sweeps of
-        ``acq_start_bins_per_period`` hypotheses per window (a pilot present from the start is found within
-        one such sweep, 5 windows by default), at about 3x the cost of a window of the steady search."""
-        return self.acq_start_sweeps * len(self._subranges(self.acq_start_bins_per_period))
+        """Windows of the start-up search after a reset, before any lock: each adds to the steady search a scan
+        of the whole carrier range for a strong pilot (see _strong_scan), so that a pilot present from the start
+        at Ec/N0 >= about -3 dB is found on the first window wherever its carrier is."""
+        return self._start_windows
 
     def shift(self, samples: float) -> None:
         """Tell the sounder that the stream jumped by ``samples`` (a gap, from the time stamps): the predicted
@@ -370,10 +400,16 @@ class PnSounder:
 
     def _reading(self, res: dict, t: float) -> dict | None:
         c = res["c"]
-        k0 = int(np.argmax(np.abs(c)))
-        cr = np.roll(c, 2 - k0)  # AERPAW: peak at index 2
-        peak3 = abs(complex(cr[1] + cr[2] + cr[3]))
-        floor = abs(complex(np.mean(cr[2000:3000]))) if cr.size >= 3000 else abs(complex(np.mean(cr[cr.size // 2:])))
+        n = c.size
+        k0 = int(np.argmax(c.real ** 2 + c.imag ** 2))
+        # AERPAW's c rolled so that its peak is at index 2 (cr[i] = c[(i + k0 - 2) mod n]), read without the roll
+        peak3 = abs(complex(c[(k0 - 1) % n] + c[k0] + c[(k0 + 1) % n]))
+        a, b = (2000, 3000) if n >= 3000 else (n // 2, n)
+        s0 = (a + k0 - 2) % n
+        seg = c[s0:s0 + (b - a)]
+        if seg.size < b - a:
+            seg = np.concatenate((seg, c[:b - a - seg.size]))
+        floor = abs(complex(np.mean(seg)))
         with np.errstate(divide="ignore", invalid="ignore"):
             power_db = 20.0 * math.log10(peak3) - self.rx_gain_db if peak3 > 0 else -math.inf
             quality_db = 20.0 * math.log10(peak3) - 20.0 * math.log10(floor) if peak3 > 0 and floor > 0 else math.nan
@@ -389,31 +425,41 @@ class PnSounder:
         return dict(zip(KEYS["meas"], (float(v) for v in vals)))
 
     # -- correlation helpers (R = band spectrum of the correlation, i.e. X[band] * conj(Q[band]))
-    def _fold(self, R: np.ndarray, phi: float) -> np.ndarray:
-        """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips: its inverse
-        N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
-        v = R * _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W)
-        F = np.zeros(self.N, dtype=np.complex128)
-        F[self._fold_ia] = v[self._fold_a]
-        if self._fold_ib.size:
-            F[self._fold_ib] += v[self._fold_b]
-        return F
+    def _fold(self, R: np.ndarray, phi: float, out: np.ndarray | None = None) -> np.ndarray:
+        """The band spectrum, phase-ramped by a lag of ``phi`` samples and folded modulo the chips (into ``out``,
+        N complex128, if given): its inverse N-point FFT / sps is r(phi + sps * k), k = 0..N-1."""
+        Z = np.zeros(self._fold_rows * self.N, dtype=np.complex128)
+        o = self._fold_o
+        np.multiply(R, _geom(self.omega[0] * phi, _TWO_PI * phi / self.L, self.W), out=Z[o:o + self.W])
+        return Z.reshape(self._fold_rows, self.N).sum(axis=0, out=out)
+
+    def _folded_ifft(self, R: np.ndarray, phis) -> np.ndarray:
+        """r at phi + sps * k (k = 0..N-1) for each phi of ``phis`` (1, 2 or 4 of them): rows of a new array."""
+        plan = self._ifft_n[len(phis)]
+        for i, phi in enumerate(phis):
+            self._fold(R, phi, out=plan.inp[i])
+        return plan() * (1.0 / self.L)  # unnormalised inverse: x (1/N) x (N/L)
+
+    def _band(self, X: np.ndarray, shift: int) -> np.ndarray:
+        """X at the band's bins + shift (an L-point spectrum), complex128, from two slices (no fancy index)."""
+        lo = (self.band_f[0] + shift) % self.L
+        if lo + self.W <= self.L:
+            return X[lo:lo + self.W].astype(np.complex128)
+        return np.concatenate((X[lo:], X[:lo + self.W - self.L])).astype(np.complex128)
 
     def _c_from_R(self, R: np.ndarray, phi: float) -> np.ndarray:
         """AERPAW's correlation vector: r at phi + sps*k, one sample per chip."""
-        return sfft.ifft(self._fold(R, phi), workers=1) * (self.N / self.L)
+        return self._folded_ifft(R, (phi,))[0]
 
     def _corr2(self, R: np.ndarray, phi: float) -> np.ndarray:
         """r at 2 samples per chip from phi: element 2k is r(phi + sps*k), 2k+1 is r(phi + sps*(k + 1/2))."""
-        F = np.stack([self._fold(R, phi), self._fold(R, phi + self.sps / 2.0)])
-        c = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        c = self._folded_ifft(R, (phi, phi + self.sps / 2.0))
         return c.T.ravel()
 
     def _lattice_from_R(self, R: np.ndarray, phi0: float) -> np.ndarray:
         """r on a lattice of 4 points per chip starting at phi0: element 4k+i is r(phi0 + sps*(k + i/4))."""
         step = self.sps / 4.0
-        F = np.stack([self._fold(R, phi0 + i * step) for i in range(4)])
-        lat = sfft.ifft(F, axis=1, workers=1) * (self.N / self.L)
+        lat = self._folded_ifft(R, [phi0 + i * step for i in range(4)])
         return lat.T.ravel()
 
     def _r_derivs(self, R: np.ndarray, tau: float):
@@ -489,8 +535,8 @@ class PnSounder:
         cfo = cfo_pred + nu
         # 2. de-rotate by the refined carrier, one FFT, band spectrum of the correlation
         np.multiply(x, _geom(0.0, -_TWO_PI * cfo / fs, L, np.complex64), out=xq)
-        X = sfft.fft(xq, workers=1)
-        R = X[self.band_idx].astype(np.complex128) * self.Qc_band
+        X = self._fft_trk()  # of xq (the plan's input buffer)
+        R = self._band(X, 0) * self.Qc_band
         return self._measure(R, delay_pred, radius, good, cfo)
 
     def _measure(self, R: np.ndarray, delay_pred: float, radius: float, good: float, cfo: float) -> dict:
@@ -555,7 +601,8 @@ class PnSounder:
         """Correlation power over hypotheses lo..hi (bins) and all lags (M-point grid): (p, scale), p the H x M
         |r|^2 (float32, a view of a buffer reused by the next call), scale per row 1 / the mean over the lags,
         from Parseval (sum over the lags of |r|^2 = sum over the band of |X Q*|^2 / M), so that each row costs
-        one in-place M-point inverse FFT and one pass for |r|^2."""
+        one in-place M-point inverse FFT (unnormalised: the mean is then the band energy itself) and one pass
+        for |r|^2."""
         W, M, bh = self.W, self.M, self.bh
         H = hi - lo + 1
         a = self._xc_half + self.band_f[0] + lo
@@ -564,11 +611,11 @@ class PnSounder:
                                                writeable=False)
         ax2 = Xs.real ** 2 + Xs.imag ** 2
         energy = np.correlate(ax2, self._Q2_band, "valid")  # sum over the band of |X Q*|^2, per row
-        scale = (float(M) * M) / np.maximum(energy.astype(np.float64), 1e-30)
+        scale = 1.0 / np.maximum(energy.astype(np.float64), 1e-30)
         if self._pbuf.shape[0] < H:
             self._pbuf = np.empty((H, M), np.float32)
         out = self._pbuf[:H]
-        B, tmp = self._bbuf, self._tbuf
+        B = self._bbuf
         for s in range(0, H, self._CHUNK):
             v = view[s:s + self._CHUNK]
             n = v.shape[0]
@@ -576,11 +623,8 @@ class PnSounder:
             Bv[:, bh + 1:M - bh] = 0
             np.multiply(v[:, bh:], self.Qc_band64[bh:], out=Bv[:, :bh + 1])
             np.multiply(v[:, :bh], self.Qc_band64[:bh], out=Bv[:, M - bh:])
-            F = sfft.ifft(Bv, axis=1, overwrite_x=True, workers=1)  # in place in the buffer
-            p = out[s:s + n]
-            np.multiply(F.real, F.real, out=p)
-            np.multiply(F.imag, F.imag, out=tmp[:n])
-            p += tmp[:n]
+            F = self._ifft_acq.rows(n)()  # in place in the buffer
+            _abs2(F, out[s:s + n])
         return out, scale
 
     def _search(self, X: np.ndarray, lo: int, hi: int):
@@ -595,6 +639,64 @@ class PnSounder:
         the two bins the search and the gate look beyond it): every search row is then a slice of it."""
         K = self._xc_half
         return np.concatenate((X[self.L - K:], X[:K + 1]))
+
+    def _scan_rows(self, Xc: np.ndarray, i0: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+        """The strong-pilot scan's rows i0..i0+H-1 (carrier bins i - max_bin): per row the peak over the mean of
+        the sub-band correlation power, and the lag of that peak (in steps of L / _s_M samples)."""
+        hs, Ms, D = self._s_half, self._s_M, self.max_bin
+        a = self._xc_half - D - hs + i0
+        Xs = Xc[a:a + H + 2 * hs - 1]
+        view = np.lib.stride_tricks.as_strided(Xs, shape=(H, 2 * hs), strides=(Xs.strides[0], Xs.strides[0]),
+                                               writeable=False)
+        energy = np.correlate(Xs.real ** 2 + Xs.imag ** 2, self._s_Q2, "valid")
+        plan = self._s_ifft.rows(H)
+        B = plan.inp
+        B[:, hs:Ms - hs] = 0
+        np.multiply(view[:, hs:], self._s_Q[hs:], out=B[:, :hs])
+        np.multiply(view[:, :hs], self._s_Q[:hs], out=B[:, Ms - hs:])
+        p = _abs2(plan(), self._s_p[:H])
+        am = np.argmax(p, axis=1)
+        return p[np.arange(H), am] / np.maximum(energy.astype(np.float64), 1e-30), am
+
+    def _strong_scan(self, x: np.ndarray, X: np.ndarray, Xc: np.ndarray, good: float,
+                     part: int = 0) -> tuple[dict | None, float]:
+        """The start-up's scan for a strong pilot: the carrier hypotheses of +-max_cfo_hz (789 bins), the inner
+        half of them (part 0: within +-max_cfo_hz/2) or the outer half (part 1), at once, each on the centre of
+        the band only (``strong_band_bins``, 128: +-2 kHz of the +-124 kHz; its share of the matched filter's
+        energy is 2 x 64/4095 x 0.5 x (1 + 1) ~ 1/32, i.e. 15 dB less than the full band) with lags every L/256
+        samples (the sub-band's correlation peak is L/128 wide). The cells cost 1/32 of the full-band ones: the
+        whole range costs about as much as 25 full-band hypotheses, half of it per window. A pilot present
+        from the start at post-correlation SNR 36 dB (Ec/N0 0 dB) peaks there at ~20 dB over the mean, less
+        the carrier and lag grid losses (<= 3.9 and 0.9 dB); noise, over ~1e5 independent cells, passes the
+        13.5 dB threshold about once in 5e4 windows, and a peak that passes is refined on the full band (3
+        carrier bins, all lags) and by a tracking step before it is believed (the strong threshold, 15 dB)."""
+        Hs, D = self._s_H, self.max_bin
+        q = Hs // 4
+        pieces = [(q, Hs - 2 * q)] if part == 0 else [(0, q), (Hs - q, q)]
+        got = [self._scan_rows(Xc, i0, H) for i0, H in pieces]
+        ratio = np.concatenate([g[0] for g in got])
+        am = np.concatenate([g[1] for g in got])
+        rows = np.concatenate([np.arange(i0, i0 + H) for i0, H in pieces])
+        Ms = self._s_M
+        i = int(np.argmax(ratio))
+        best = float(ratio[i])
+        if best < self.strong_scan_threshold:
+            return None, best
+        d = int(rows[i]) - D
+        tau_c = am[i] * (self.L / Ms)
+        # the full band at that carrier (and its neighbours): the code phase to half a chip, near the coarse one
+        lo, hi = max(-D, d - 1), min(D, d + 1)
+        pf, scale = self._search_power(Xc, lo, hi)
+        lags = np.arange(self.M) * self.acq_lag_step
+        near = np.abs((lags - tau_c + self.L / 2) % self.L - self.L / 2) <= 2 * self.L / Ms
+        cols = np.flatnonzero(near)
+        sub = pf[:, cols] * scale[:, None]
+        r, c = np.unravel_index(int(np.argmax(sub)), sub.shape)
+        self.acq_steps += 1
+        res = self._track_step(x, (lo + r) * self.df, float(lags[cols[c]]), self.acq_lag_step, good)
+        if res["detected"] and res["stat_db"] >= self.strong_threshold_db:
+            return self._locked(x, res, good, best), best
+        return None, best
 
     def _gate(self, X: np.ndarray, cfo: float, tau: float) -> bool:
         """A candidate of the previous window, looked at on this one before the full verification: its own
@@ -628,7 +730,8 @@ class PnSounder:
 
     def _acquire(self, x: np.ndarray, good: float) -> dict:
         # candidates of the previous window, verified on this one
-        X = sfft.fft(x, workers=1)
+        np.copyto(self._fft_acq.inp, x)
+        X = self._fft_acq()  # valid until the next window's search (the tracking step has its own buffers)
         Xc = self._centred(X)
         pending, self._pending = self._pending, []
         for cfo, tau in pending:
@@ -638,9 +741,20 @@ class PnSounder:
             res = self._track_step(x, cfo, tau, self.acq_lag_step + 2.0, good)
             if res["detected"] and res["stat_db"] >= self.confirm_threshold_db:
                 return self._locked(x, res, good, 0.0)
-        # the start-up search (wide sub-ranges, a few sweeps) until the steady one (narrow, cheap) takes over
-        H = self.acq_start_bins_per_period if self.searching_fast else self.acq_bins_per_period
-        self._acq_windows += 1
+        # the start-up search: windows of the sweep at full sensitivity from the last known carrier outwards
+        # (the 1st, 4th, ...) and of the scan for a strong pilot, the inner carriers on the 2nd, 5th, ... and the
+        # outer ones on the 3rd, 6th, ... (each about the cost of a sweep's window: the start-up costs what the
+        # steady search does); once it is over, the sweep starts again from the centre
+        if self.searching_fast:
+            self._acq_windows += 1
+            phase = (self._acq_windows - 1) % 3
+            if phase:
+                res, best = self._strong_scan(x, X, Xc, good, phase - 1)
+                return res if res is not None else self._not_found(X, good, best)
+        elif not self._steady:
+            self._steady = True
+            self._acq_queue = []
+        H = self.acq_bins_per_period
         if not self._acq_queue or H != self._acq_h:
             self._acq_h = H
             self._acq_queue = self._subranges(H)
@@ -709,9 +823,12 @@ class PnSounder:
                 self._pending.append((res["cfo_hz"], res["delay"]))
             else:
                 self._pending.append((d * self.df, tau))
-        # not found: AERPAW's readings at the last known carrier and phase, nothing calibrated
+        return self._not_found(X, good, best)
+
+    def _not_found(self, X: np.ndarray, good: float, best: float) -> dict:
+        """Not found: AERPAW's readings at the last known carrier and phase, nothing calibrated."""
         dl = int(round(self.last_cfo_hz / self.df))
-        R = X[(self.band_idx + dl) % self.L].astype(np.complex128) * self.Qc_band
+        R = self._band(X, dl) * self.Qc_band
         c = self._c_from_R(R, self.last_delay % self.sps) / good
         return {"detected": False, "c": c, "acq_ratio_db": 10 * math.log10(max(best, 1e-30)),
                 "cfo_hz": math.nan, "delay": math.nan}
