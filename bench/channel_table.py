@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The per-channel closed-loop table (README, "On every shipped channel model") from campaigns run per strategy:
-``afar_bench closed-loop --channel NAME --strategies default`` and ``--strategies paper,lawnmower`` on the same
-seeds, written as DIR/def_NAME.json and DIR/pl_NAME.json. Prints the Markdown rows and the paper / default
+``afar_bench closed-loop --channel NAME --strategies default`` and ``--strategies paper,lawnmower``, written as
+DIR/def_NAME.json and DIR/pl_NAME.json; the table is over the missions (seeds) both runs flew. Prints the Markdown rows and the paper / default
 ratio of the means at each mark (issue 13's target: >= 3x at both marks).
 
   .venv/bin/python bench/channel_table.py out/bench/channels
@@ -10,7 +10,18 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 CHANNELS = ("afar", "free-space-clipping", "two-ray", "field")
+
+
+def _summary(rows, key):
+    """mean and median of ``key`` per mark ("180", "600") over the rows."""
+    out = {}
+    for m in sorted({r["mark_s"] for r in rows}):
+        v = np.array([r[key] for r in rows if r["mark_s"] == m and r[key] is not None], float)
+        out[f"{m:g}"] = {"mean": float(np.mean(v)), "median": float(np.median(v)), "n": int(v.size)}
+    return out
 
 
 def main(argv=None):
@@ -20,14 +31,16 @@ def main(argv=None):
         parts = [json.loads(p.read_text()) for p in (d / f"def_{ch}.json", d / f"pl_{ch}.json") if p.exists()]
         if not parts:
             continue
-        seeds = [tuple(p["seeds"]) for p in parts]
-        if len(set(seeds)) != 1:
-            print(f"{ch}: the campaigns differ in their seeds, skipped", file=sys.stderr)
-            continue
+        common = sorted(set.intersection(*(set(p["seeds"]) for p in parts)))   # the missions flown by every run
+        seeds = [common]
         summ, bound = {}, None
         for p in parts:
-            summ.update(p["summary"])
-            bound = bound or p.get("bound_default")
+            for st in p["strategies"]:
+                summ[st] = _summary([r for r in p["results"] if r["strategy"] == st and r["mission"] in common],
+                                    "error_m")
+                if st == "default":
+                    bound = _summary([r for r in p["results"] if r["strategy"] == st and r["mission"] in common],
+                                     "crlb_m")
         n = len(seeds[0])
         have = [s for s in ("default", "paper", "lawnmower") if s in summ]
 
