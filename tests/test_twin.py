@@ -172,10 +172,10 @@ def test_reading_twin_is_fast_enough_for_monte_carlo():
     ts = np.linspace(0, 600, 601)
     e = 150 + 100 * np.cos(ts / 60)
     n = 135 + 100 * np.sin(ts / 60)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()  # CPU time of this thread: a loaded machine (CI neighbours) does not count
     r = tw.along(ts, e, n, np.full(ts.size, 40.0), np.zeros(ts.size))
     assert r["t"].size == 18315
-    assert time.perf_counter() - t0 < 1.0
+    assert time.thread_time() - t0 < 1.0  # ~15 ms vectorised (bench/bench_twin.py)
 
 
 # ------------------------------------------------------------------------- IQ-level twin through pn_sounder
