@@ -159,14 +159,19 @@ def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
     assert st["bridge"].get("link_losses", 0) >= 1 and st["twin_sync_timeouts"] >= 1, st
     assert "MAVLink link DOWN" in r.stdout and "fault: the MAVLink link is back" in r.stdout
     # interference 30 dB over the noise for 6 s: the sounder's quality is noise-like inside the burst (as in
-    # test_twin's fault test: ~44 dB) and higher around it
+    # test_twin's fault test: ~44 dB). Around it, either the pilot was heard (quality higher by > 8 dB) or,
+    # where the path had taken the drone out of the pilot's range (quality noise-like there too), the burst's
+    # power shows in the reading's power (power_db, finite in every reading): 30 dB over a noise-dominated
+    # band, so > 20 dB above the level around it (measured +27..29 dB on such a path; a pilot strong enough
+    # to mask that rise would be heard: the first case). Without the burst both fail.
     rd = read_readings_csv(out / "readings.csv")
     t0 = s["t0"]
-    q = rd["quality_db"]
+    q, pw = rd["quality_db"], rd["power_db"]
     inb = (rd["t"] > t0 + 33.2) & (rd["t"] < t0 + 38.8)
     near = ((rd["t"] > t0 + 26.5) & (rd["t"] < t0 + 32.5)) | ((rd["t"] > t0 + 49) & (rd["t"] < t0 + 55))
-    assert np.nanmedian(q[inb]) < 55 and np.nanmedian(q[inb]) < np.nanmedian(q[near]) - 8, \
-        (np.nanmedian(q[inb]), np.nanmedian(q[near]))
+    q_in, q_near = np.nanmedian(q[inb]), np.nanmedian(q[near])
+    rise = np.nanmedian(pw[inb]) - np.nanmedian(pw[near])
+    assert q_in < 55 and (q_in < q_near - 8 or rise > 20), (q_in, q_near, rise)
 
 
 if __name__ == "__main__":
