@@ -33,6 +33,12 @@ def _empty(shape, dtype):
     return np.empty(shape, dtype)
 
 
+def _fftw_plan(inp, out, inverse: bool):
+    """FFTW's plan along the last axis of ``inp`` into ``out``, measured by estimate only (microseconds)."""
+    return _pyfftw.FFTW(inp, out, axes=(-1,), direction="FFTW_BACKWARD" if inverse else "FFTW_FORWARD",
+                        flags=("FFTW_ESTIMATE",), threads=1)
+
+
 class Plan:
     """An unnormalised FFT along the last axis of the fixed buffer ``inp`` (complex), into ``out`` (the same
     buffer when ``inplace``). Fill ``inp`` (or a leading slice of its rows, see ``rows``), call, read ``out``:
@@ -50,11 +56,7 @@ class Plan:
         self.inp = _empty(self.shape, dtype)
         self.inp[...] = 0
         self.out = self.inp if inplace else _empty(self.shape, dtype)
-        self._fftw = None
-        if use_fftw:
-            self._fftw = _pyfftw.FFTW(self.inp, self.out, axes=(-1,),
-                                      direction="FFTW_BACKWARD" if inverse else "FFTW_FORWARD",
-                                      flags=("FFTW_ESTIMATE",), threads=1)
+        self._fftw = _fftw_plan(self.inp, self.out, self.inverse) if use_fftw else None
         self._sub: dict[int, Plan] = {}
 
     def __call__(self) -> np.ndarray:
@@ -79,10 +81,7 @@ class Plan:
             p.inp = self.inp[:n]
             p.out = self.out[:n] if self.out is not self.inp else p.inp
             p._sub = {}
-            p._fftw = None
-            if self._fftw is not None:  # the same backend as this plan
-                p._fftw = _pyfftw.FFTW(p.inp, p.out, axes=(-1,),
-                                       direction="FFTW_BACKWARD" if self.inverse else "FFTW_FORWARD",
-                                       flags=("FFTW_ESTIMATE",), threads=1)
+            # the same backend as this plan
+            p._fftw = _fftw_plan(p.inp, p.out, self.inverse) if self._fftw is not None else None
             self._sub[n] = p
         return p
