@@ -160,6 +160,31 @@ def test_readings_without_any_telemetry_are_judged_after_the_wall_timeout():
     assert all(not s["accepted"] for s in _messages(dbg))
 
 
+def test_a_flood_of_readings_waits_for_its_telemetry_past_the_wall_timeout():
+    # A replay faster than real time (or a loaded machine draining the meas port first): 10 s of readings at
+    # once, their telemetry only after 3x the wall timeout. At 1x that would be an outage; here the readings'
+    # clock runs far ahead of the wall clock, so they wait and every one finds its position.
+    tb = gr.top_block()
+    filt = afar_blocks.sample_filter("default", telemetry_wall_s=0.4)
+    dbg = blocks.message_debug()
+    tb.msg_connect(filt, "sample", dbg, "store")
+    tb.start()
+    n = 300
+    for i in range(n):
+        filt._post(pmt.intern("meas"), to_pmt({"t": 0.03276 * i, "power_db": 10.0, "quality_db": 72.0}))
+    time.sleep(1.2)
+    for k in range(60):                          # 5 Hz fixes over the readings, 40 m up
+        filt._post(pmt.intern("telemetry"), to_pmt({"t": 0.2 * k, "lat": 35.7280, "lon": -78.6980 + 2e-6 * k,
+                                                    "alt_m": 40.0}))
+    deadline = time.time() + 10
+    while time.time() < deadline and filt.counts()["readings"] < n:
+        time.sleep(0.05)
+    tb.stop()
+    tb.wait()
+    c = filt.counts()
+    assert c["readings"] == n and c["no_telemetry"] == 0 and c["used"] > 0.9 * n
+
+
 def test_mission_control_counts_a_malformed_message_and_keeps_running(tmp_path):
     tb = gr.top_block()
     mc = afar_blocks.mission_control("lawnmower", log_path=str(tmp_path / "m.jsonl"))

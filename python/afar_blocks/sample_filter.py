@@ -27,6 +27,7 @@ class sample_filter(QueuedHandlers, gr.basic_block):
 
     _thread_name = "afar-sample-filter"
     _stop_timeout_s = 5.0
+    FLOOD_RATE = 3.0     # readings arriving this much faster than the wall clock are a flood (see _expire_if_stale)
 
     def __init__(self, preset: str = "default", config="", max_queue: int = 100000, telemetry_wall_s: float = 2.0):
         gr.basic_block.__init__(self, name="afar_sample_filter", in_sig=None, out_sig=None)
@@ -34,7 +35,8 @@ class sample_filter(QueuedHandlers, gr.basic_block):
         # GNU Radio drains each input port's queue in turn, so readings can run far ahead (in stream time) of
         # the telemetry that goes with them when the flowgraph runs faster than real time. Here a reading
         # waits for a fix after it; only when no telemetry has come for telemetry_wall_s seconds of wall time
-        # are the waiting readings judged (and, lacking telemetry around them, counted and left out).
+        # are the waiting readings judged (and, lacking telemetry around them, counted and left out), and not
+        # while the readings come in faster than the wall clock (a flood: their telemetry is queued behind them).
         over.setdefault("telemetry_timeout_s", 1e9)
         self.core = SampleFilter(filter_config(preset, over))
         self.telemetry_wall_s = float(telemetry_wall_s)
@@ -93,10 +95,23 @@ class sample_filter(QueuedHandlers, gr.basic_block):
                 return
 
     def _expire_if_stale(self):
-        if self.core.n_pending and time.monotonic() - self._last_tel_wall > self.telemetry_wall_s:
-            with self._lock:
-                out = self.core.expire()
-            self._publish(out)
+        span = self.core.pending_span
+        if span is None:
+            return
+        wall = time.monotonic() - self._last_tel_wall
+        if wall <= self.telemetry_wall_s:
+            return
+        # A flood (a replay faster than real time, or a loaded machine where GNU Radio drains the meas port
+        # before the telemetry port) runs the readings' own clock ahead of the wall clock: their telemetry is
+        # queued behind them, not lost. Readings are judged without it only once the wall clock has caught up
+        # with them (at most FLOOD_RATE x faster), as a real outage at 1x does after telemetry_wall_s.
+        last_tel = self.core.track.last_t
+        since = span[1] - (last_tel if math.isfinite(last_tel) else span[0])
+        if since > self.FLOOD_RATE * wall + self.telemetry_wall_s:
+            return
+        with self._lock:
+            out = self.core.expire()
+        self._publish(out)
 
     @staticmethod
     def _time_order(items):

@@ -328,6 +328,14 @@ class SampleFilter:
         """Readings waiting for telemetry after them."""
         return self._pending.n
 
+    @property
+    def pending_span(self) -> tuple[float, float] | None:
+        """(first, last) time of the readings waiting for telemetry, or None."""
+        if self._pending.n == 0:
+            return None
+        t = self._pending.col("t")
+        return float(t[0]), float(t[-1])
+
     def expire(self) -> list[dict]:
         """Judge every reading still waiting for telemetry now (a live system calls this when no telemetry has
         come for a while by its own clock), without closing the open sample."""
