@@ -74,3 +74,17 @@ def test_campaign_report_states_the_protocol_and_the_tail():
     assert s["over_100m"] == 2 and s["max"] == 150.0 and s["expected_error_mean"] == 8.0
     md = "\n".join(tails_markdown({"default": {"600": s}}, [600.0]))
     assert "| default | 600 s | 150.0 | 2 of 4 | 8.0 |" in md
+
+
+def test_campaign_report_splits_the_rovers_inside_and_outside_the_drone_box():
+    """The report gives the default's errors and its bound apart for rovers the drone can fly over and for
+    rovers north of the drone box (where the bound grows with the distance to the box's edge)."""
+    from afar_blocks.apps.bench import class_markdown
+    rows = [{"mission": k, "strategy": "default", "mark_s": 600.0, "error_m": e, "crlb_m": b,
+             "rover_in_drone_box": k < 2} for k, (e, b) in enumerate([(2.0, 1.0), (4.0, 3.0), (120.0, 90.0),
+                                                                        (60.0, 50.0)])]
+    rows.append({"mission": 9, "strategy": "paper", "mark_s": 600.0, "error_m": 500.0, "crlb_m": None,
+                 "rover_in_drone_box": True})           # another strategy's row is not the default's
+    md = "\n".join(class_markdown({"marks_s": [600.0], "results": rows}))
+    assert "| inside the drone box | 2 | 3.0 / 3.0 / 3.8 | 0 | 2.0 / 2.0 |" in md
+    assert "| outside the drone box | 2 | 90.0 / 90.0 / 114.0 | 1 | 70.0 / 70.0 |" in md

@@ -516,6 +516,7 @@ def closed_markdown(out) -> list[str]:
     lines = _md_summary(out["summary"], marks, f"Closed loop on the reading-level twin, channel {ch}: error (m) over "
                         f"{out['missions']} missions (rover uniform in the rover box)", out.get("bound_default"))
     lines += tails_markdown(out["summary"], marks)
+    lines += class_markdown(out)
     lines += [protocol_line(out["seeds"]), ""]
     t = out["targets"]
     lines.append("| target | value |")
@@ -580,6 +581,34 @@ def tails_markdown(summary: dict, marks) -> list[str]:
             x = v.get("expected_error_mean")
             lines.append(f"| {name} | {m:g} s | {v['max']:.1f} | {v['over_100m']} of {v['n']} | "
                          f"{'-' if x is None else f'{x:.1f}'} |")
+    return lines + [""]
+
+
+def class_markdown(out) -> list[str]:
+    """The default's errors and its paths' Cramér-Rao bound by where the rover is: inside the drone box (the
+    drone can fly over it) or outside it (the rover box reaches ~110 m north of the drone box: the drone can
+    only come as near as the box's edge, and the bound there grows with the distance to the edge)."""
+    marks = out["marks_s"]
+    rows = [r for r in out["results"] if r["strategy"] == "default" and r["error_m"] is not None
+            and r.get("rover_in_drone_box") is not None]
+    if not rows:
+        return []
+    lines = ["| rover | missions | " + " | ".join(f"mean / median / p90 @ {m:g} s | > 100 m @ {m:g} s | bound mean / "
+                                                  f"median @ {m:g} s" for m in marks) + " |",
+             "| --- | --- |" + " --- | --- | --- |" * len(marks)]
+    for inside, name in ((True, "inside the drone box"), (False, "outside the drone box")):
+        part = [r for r in rows if bool(r["rover_in_drone_box"]) == inside]
+        if not part:
+            continue
+        summ = summarize(part, "strategy", marks).get("default", {})
+        bnd = bound_summary(part, marks)
+        cells = []
+        for m in marks:
+            v, b = summ.get(f"{m:g}"), bnd.get(f"{m:g}")
+            cells += ["-", "-"] if v is None else [f"{v['mean']:.1f} / {v['median']:.1f} / {v['p90']:.1f}",
+                                                   f"{v['over_100m']}"]
+            cells.append("-" if b is None else f"{b['mean']:.1f} / {b['median']:.1f}")
+        lines.append(f"| {name} | {len({r['mission'] for r in part})} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
