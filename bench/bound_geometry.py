@@ -22,7 +22,6 @@ it is a lower bound) for 600-s paths at 5 m/s, one sample per second of 30 readi
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -30,8 +29,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from afar_blocks.core.bound import position_crlb  # noqa: E402
+from afar_blocks.core.bound import model_kwargs, position_crlb  # noqa: E402
 from afar_blocks.core.field import AFAR_FIELD  # noqa: E402
+from afar_blocks.sim.channel import bound_model  # noqa: E402
 
 SPEED, MARKS, READINGS = 5.0, (180, 600), 30.0
 
@@ -77,17 +77,8 @@ def paths(field=AFAR_FIELD, duration_s: int = 600):
     return out, (E0 + E1) / 2.0, N1 + m
 
 
-def channel_model(path=None) -> dict:
-    p = json.loads(Path(path or Path(__file__).resolve().parents[1] / "python/afar_blocks/sim/afar_channel.json")
-                   .read_text())
-    depth, k = p["pattern"]["depth_db"], p["pattern"]["sharpness"]
-    return dict(exponent=p["path_loss"]["exponent"], sigma_s_db=p["shadowing"]["std_db"],
-                corr_m=p["shadowing"]["corr_m"], sigma_w_db=p["fast_fading"]["std_db"], tx_h=p["rover_height_m"],
-                pattern=lambda el: -depth * np.abs(np.sin(el)) ** k)
-
-
 def table(distances=(-100.0, 0.0, 10.0, 30.0, 60.0, 100.0)):
-    kw = channel_model()
+    kw = model_kwargs(bound_model())
     ps, ce, edge_n = paths()
     rows = []
     for name, (e, n, h) in ps.items():

@@ -60,3 +60,24 @@ def test_bin_path():
     t = np.arange(0, 10, 1 / 30)
     e, n, h, c = bound.bin_path(t, t, 2 * t, np.full(t.size, 40.0), 1.0)
     assert e.size == 10 and np.all(c == 30) and np.allclose(n, 2 * e)
+
+
+def test_samples_crlb_takes_the_accepted_measured_samples_by_the_mark():
+    """The bound from a mission's samples is position_crlb on the accepted measured/saturated ones that ended by
+    the mark, each counted by its readings; censored, rejected and late samples add nothing."""
+    from afar_blocks.core.field import AFAR_FIELD
+    f = AFAR_FIELD.frame
+    e, n, h = _circle(40, 60.0, 40.0)
+    e, n = e + 150.0, n + 130.0
+    lat, lon = f.to_latlon(e, n)
+    good = [{"lat": a, "lon": b, "alt_m": c, "t_end": float(k), "accepted": True, "kind": "measured", "n": 30}
+            for k, (a, b, c) in enumerate(zip(lat, lon, h))]
+    noise = [dict(good[0], kind="censored"), dict(good[1], accepted=False), dict(good[2], t_end=1e6)]
+    model = {"exponent": 2.5, "sigma_s_db": 5.0, "corr_m": 30.0, "sigma_w_db": 1.0, "tx_h": 1.5,
+             "pattern_depth_db": 20.0, "pattern_sharpness": 8.0}
+    b = bound.samples_crlb(good + noise, 150.0, 130.0, model, f, until_t=1000.0)
+    ref = bound.position_crlb(e, n, h, 150.0, 130.0, counts=np.full(40, 30.0), **bound.model_kwargs(model))
+    assert np.isfinite(b) and abs(b - ref) < 1e-3 * ref        # (the lat/lon round trip moves the points by ~mm)
+    # the pattern is part of the model: a deeper null tells more about the elevation, so the bound changes
+    assert abs(bound.samples_crlb(good, 150.0, 130.0, dict(model, pattern_depth_db=0.0), f) - b) > 1e-3 * b
+    assert bound.samples_crlb(good[:3], 150.0, 130.0, model, f) == float("inf")

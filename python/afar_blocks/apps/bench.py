@@ -71,7 +71,8 @@ def summarize(rows, key: str, marks) -> dict:
     return out
 
 
-def _md_summary(summary: dict, marks, title: str, bound: dict | None = None) -> list[str]:
+def _md_summary(summary: dict, marks, title: str, bound: dict | None = None,
+                bound_label: str = "Cramér-Rao bound (default's paths)") -> list[str]:
     lines = [f"**{title}**", "", "| estimator | " + " | ".join(f"mean @ {m:g} s | median @ {m:g} s" for m in marks)
              + (" | p90 @ " + " | p90 @ ".join(f"{m:g} s" for m in marks) if any("p90" in v for s in summary.values()
                                                                                  for v in s.values()) else "") + " |"]
@@ -90,7 +91,7 @@ def _md_summary(summary: dict, marks, title: str, bound: dict | None = None) -> 
             v = bound.get(f"{m:g}")
             cells += ["-", "-"] if v is None else [f"{v['mean']:.1f}", f"{v['median']:.1f}"]
         cells += [f"{bound[f'{m:g}']['p90']:.1f}" if f"{m:g}" in bound else "-" for m in marks]
-        lines.append("| Cramér-Rao bound (default's paths) | " + " | ".join(cells) + " |")
+        lines.append(f"| {bound_label} | " + " | ".join(cells) + " |")
     lines.append("")
     return lines
 
@@ -102,10 +103,20 @@ def _offline_one(path: str, marks) -> list[dict]:
     meta = rec.meta.get("_meta_path", "")
     source = "emulator" if "emulator" in Path(meta).name or "emulator" in rec.name else "testbed"
     rows = []
+    bound = {}
+    if rec.truth is not None and source == "testbed":   # the bound on the flight's own path (the calibrated
+        # channel's Gaussian part: not the emulator's free space), from the default filter's measured samples
+        from ..core.bound import samples_crlb
+        from ..sim.channel import bound_model
+        samples, _ = offline.filter_record(rec, "default")
+        te, tn = AFAR_FIELD.frame.to_en(*rec.truth)
+        bound = {m: samples_crlb(samples, float(te), float(tn), bound_model(), AFAR_FIELD.frame,
+                                 until_t=rec.takeoff_s + m) for m in marks}
     for r in offline.replay_record(rec, marks=marks, baselines=True):
         rows.append({"flight": rec.name, "source": source, "estimator": r["preset"], "mark_s": float(r["mark_s"]),
                      "lat": r["lat"], "lon": r["lon"], "sigma_m": r.get("sigma_m"), "error_m": r["error_m"],
-                     "expected_error_m": r.get("expected_error_m"), "n_samples": r.get("n_samples")})
+                     "expected_error_m": r.get("expected_error_m"), "n_samples": r.get("n_samples"),
+                     "crlb_m": bound.get(float(r["mark_s"])) if r["preset"] == "default" else None})
     return rows
 
 
@@ -139,21 +150,26 @@ def run_offline(args) -> int:
 
 def offline_markdown(out) -> list[str]:
     marks = out["marks_s"]
-    lines = ["| flight | " + " | ".join(f"{e} @ {m:g} s" for m in marks for e in ESTIMATORS) + " |",
-             "|" + " --- |" * (1 + len(marks) * len(ESTIMATORS))]
+    lines = ["| flight | " + " | ".join(f"{e} @ {m:g} s" for m in marks for e in ESTIMATORS) + " | "
+             + " | ".join(f"bound @ {m:g} s" for m in marks) + " |",
+             "|" + " --- |" * (1 + len(marks) * (len(ESTIMATORS) + 1))]
     for f in out["flights"]:
-        cells = []
+        cells, bounds = [], []
         for m in marks:
             for e in ESTIMATORS:
                 r = next((r for r in out["results"] if r["flight"] == f and r["estimator"] == e and r["mark_s"] == m),
                          None)
                 cells.append("-" if r is None or r["error_m"] is None else f"{r['error_m']:.1f}")
-        lines.append(f"| {f} | " + " | ".join(cells) + " |")
+                if e == "default":
+                    bounds.append(_fmt(None if r is None else r.get("crlb_m")))
+        lines.append(f"| {f} | " + " | ".join(cells + bounds) + " |")
     lines.append("")
     for name, s in out["summary"].items():
         title = {"all": "all flights", "testbed": "the real testbed flights",
                  "emulator": "the AERPAW emulator flight"}.get(name, name)
-        lines += _md_summary({e: s[e] for e in ESTIMATORS if e in s}, marks, f"Error (m) over {title}")
+        part = [r for r in out["results"] if name == "all" or r["source"] == name]
+        lines += _md_summary({e: s[e] for e in ESTIMATORS if e in s}, marks, f"Error (m) over {title}",
+                             bound_summary(part, marks, key="estimator"), "Cramér-Rao bound (the flights' paths)")
         if name == "all" and "default" in s:
             lines += tails_markdown({"default": s["default"]}, marks)
     return lines
@@ -162,27 +178,11 @@ def offline_markdown(out) -> list[str]:
 # ------------------------------------------------------------------------------------------------ closed loop
 def _bound_at(res: dict, mark: float) -> float:
     """The Cramér-Rao bound (m) on the rover position from the measured samples up to ``mark`` of a mission."""
-    from ..core.bound import position_crlb
-    t0 = res["t0"] or 0.0
-    s = [x for x in res["samples"] if x.get("accepted") and x.get("kind", "measured") in ("measured", "saturated")
-         and x["t_end"] - t0 <= mark and all(math.isfinite(float(x[k])) for k in ("lat", "lon", "alt_m"))]
-    if len(s) < 4:
-        return math.inf
+    from ..core.bound import samples_crlb
     f = AFAR_FIELD.frame
-    e, n = f.to_en(np.array([x["lat"] for x in s]), np.array([x["lon"] for x in s]))
-    h = np.array([x["alt_m"] for x in s])
-    counts = np.array([max(1, int(x.get("n", 1))) for x in s])
     te, tn = f.to_en(res["rover"]["lat"], res["rover"]["lon"])
-    bm = res["bound_model"]
-    pattern = None
-    if "pattern_depth_db" in bm:
-        depth, k = bm["pattern_depth_db"], bm["pattern_sharpness"]
-
-        def pattern(el):
-            return -depth * np.abs(np.sin(el)) ** k
-    return position_crlb(np.asarray(e), np.asarray(n), h, float(te), float(tn), exponent=bm["exponent"],
-                         sigma_s_db=bm["sigma_s_db"], corr_m=bm["corr_m"], sigma_w_db=bm["sigma_w_db"],
-                         counts=counts, tx_h=bm["tx_h"], pattern=pattern)
+    return samples_crlb(res["samples"], float(te), float(tn), res["bound_model"], f,
+                        until_t=(res["t0"] or 0.0) + mark)
 
 
 def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
@@ -483,11 +483,12 @@ def run_closed_loop(args) -> int:
     return 0
 
 
-def bound_summary(rows, marks) -> dict:
+def bound_summary(rows, marks, key: str = "strategy") -> dict:
     """{mark: {n, mean, median, p90}} of the Cramér-Rao bound along the default's paths (finite ones)."""
     bound = {}
     for mark in marks:
-        b = np.array([r["crlb_m"] for r in rows if r["strategy"] == "default" and r["mark_s"] == mark], float)
+        b = np.array([r["crlb_m"] for r in rows if r[key] == "default" and r["mark_s"] == mark
+                      and r.get("crlb_m") is not None], float)
         b = b[np.isfinite(b)]
         if b.size:
             bound[f"{mark:g}"] = {"n": int(b.size), "mean": float(b.mean()), "median": float(np.median(b)),

@@ -82,6 +82,35 @@ def position_crlb(e, n, h, tx_e, tx_n, *, exponent: float, sigma_s_db: float, co
     return float(np.sqrt(var)) if np.isfinite(var) and var > 0 else float("inf")
 
 
+def model_kwargs(model: dict) -> dict:
+    """``position_crlb``'s keyword arguments from a channel's bound model (``ChannelModel.bound_model()``: the
+    exponent, the shadowing std and correlation distance, the per-reading std, the rover antenna's height and,
+    when it has one, the pattern ``-depth |sin el|^sharpness``)."""
+    kw = {k: float(model[k]) for k in ("exponent", "sigma_s_db", "corr_m", "sigma_w_db", "tx_h")}
+    if "pattern_depth_db" in model:
+        depth, k = float(model["pattern_depth_db"]), float(model["pattern_sharpness"])
+
+        def pattern(el):
+            return -depth * np.abs(np.sin(el)) ** k
+        kw["pattern"] = pattern
+    return kw
+
+
+def samples_crlb(samples, tx_e: float, tx_n: float, model: dict, frame, until_t: float = np.inf) -> float:
+    """The bound (m) from a mission's radio-map samples (the filter's dicts) that ended by ``until_t``: the
+    accepted measured (and saturated) ones with a finite position, each weighted by its count of readings;
+    ``frame`` maps lat/lon to the ENU metres of (tx_e, tx_n)."""
+    s = [x for x in samples if x.get("accepted") and x.get("kind", "measured") in ("measured", "saturated")
+         and x["t_end"] <= until_t and all(np.isfinite(float(x[k])) for k in ("lat", "lon", "alt_m"))]
+    if len(s) < 4:
+        return float("inf")
+    e, n = frame.to_en(np.array([x["lat"] for x in s]), np.array([x["lon"] for x in s]))
+    h = np.array([x["alt_m"] for x in s], float)
+    counts = np.array([max(1, int(x.get("n", 1))) for x in s], float)
+    return position_crlb(np.asarray(e, float), np.asarray(n, float), h, float(tx_e), float(tx_n), counts=counts,
+                         **model_kwargs(model))
+
+
 def bin_path(t, e, n, h, bin_s: float = 1.0):
     """Average a path into bins of ``bin_s`` seconds: (e, n, h, counts) per bin (the samples of the bound)."""
     t = np.asarray(t, float)

@@ -90,6 +90,21 @@ def load_params(path=None, overrides: dict | None = None) -> dict:
     return _merge(params, overrides or {})
 
 
+def bound_model(params: dict | None = None, *, exponent: float | None = None, tx_h: float | None = None) -> dict:
+    """The Gaussian part of the channel for the Cramér-Rao bound (``core.bound.model_kwargs``): the exponent
+    (default: the calibrated mean, else a flight's draw), the clear line-of-sight shadowing (std, correlation),
+    the per-reading spread while moving, the rover antenna's height and the antenna pattern (-depth
+    |sin el|^sharpness). ``params``: the channel parameters (default: the calibrated ``afar_channel.json``)."""
+    p = load_params() if params is None else params
+    sh, pp, ff = p["shadowing"], p["pattern"], p["fast_fading"]
+    out = {"exponent": float(p["path_loss"]["exponent"] if exponent is None else exponent),
+           "sigma_s_db": float(sh["std_db"]), "corr_m": float(sh["corr_m"]), "sigma_w_db": float(ff["std_db"]),
+           "tx_h": float(p.get("rover_height_m", 1.5) if tx_h is None else tx_h)}
+    if pp.get("shape") == "power":
+        out.update(pattern_depth_db=float(pp["depth_db"]), pattern_sharpness=float(pp["sharpness"]))
+    return out
+
+
 def dipole_db(el_rad):
     """Power gain (dB, 0 at the horizon) of a vertical half-wave dipole at elevation ``el_rad``: its null is
     straight up (and down). Clipped at -60 dB."""
@@ -452,12 +467,7 @@ class AfarChannel(LinkGeometry):
         line-of-sight shadowing (std, correlation), the per-reading spread while moving, the rover antenna's
         height and the antenna pattern (-depth |sin el|^sharpness). Blockage, censoring and saturation, which
         only make the twin harder, are left out, so the bound stays a lower bound."""
-        sh, pp, ff = self.params["shadowing"], self.params["pattern"], self.params["fast_fading"]
-        out = {"exponent": float(self.draw.exponent), "sigma_s_db": float(sh["std_db"]),
-               "corr_m": float(sh["corr_m"]), "sigma_w_db": float(ff["std_db"]), "tx_h": float(self.rover_h)}
-        if pp.get("shape") == "power":
-            out.update(pattern_depth_db=float(pp["depth_db"]), pattern_sharpness=float(pp["sharpness"]))
-        return out
+        return bound_model(self.params, exponent=self.draw.exponent, tx_h=self.rover_h)
 
     def describe(self) -> dict:
         """The flight's drawn values and the main parameters (for logs)."""
