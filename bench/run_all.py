@@ -5,7 +5,8 @@
 Runs, one after the other (each measures its own baseline side by side in the same run): the sounder against
 an AERPAW-style reference chain, the radio map against the paper's per-sample scikit-learn refit, the MAVLink
 bridge's latency and the emulator's speed, the twins' speed and their match, then the localization benchmarks
-(offline on the real flight records, closed loop on the twin with the Cramér-Rao bound).
+(the Cramér-Rao bound by rover position for paths inside the drone box, offline on the real flight records,
+closed loop on the twin with the Cramér-Rao bound).
 """
 import argparse
 import subprocess
@@ -41,6 +42,7 @@ def main(argv=None):
          + (["--updates", "10", "--paper-updates", "2"] if q else [])),
         ("mavlink", [PY, "bench/bench_mavlink.py", "--out", str(out)] + (["--seconds", "5"] if q else [])),
         ("twin", [PY, "bench/bench_twin.py", "--out", str(out), "--match"] + (["--iq-seconds", "2"] if q else [])),
+        ("bound geometry", [PY, "bench/bound_geometry.py", "--md", str(out / "bound_geometry.md")]),
         ("offline", [PY, "apps/afar_bench", "offline", "-o", str(out / "offline.json"), "--md", str(out / "offline.md")]),
         ("closed loop", [PY, "apps/afar_bench", "closed-loop", "--missions", str(5 if q else a.missions),
                          "-o", str(out / "closed_loop.json"), "--md", str(out / "closed_loop.md"),
