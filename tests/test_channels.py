@@ -43,7 +43,10 @@ class WrongShape(ChannelModel):
 # --- afar: the default, bit-identical
 def test_afar_readings_are_bit_identical_to_before_the_interface():
     # The golden readings were written by the code before sim/channels existed (same seed, same path): every
-    # value must match exactly (NaN stored as -999), so the calibrated twin's results did not move.
+    # value must match (NaN stored as -999), so the calibrated twin's results did not move. To the last few
+    # bits, not bit for bit: numpy's exp/log take another SIMD path on another CPU (measured: up to 4e-13 dB
+    # and 5e-12 Hz between two x86-64 machines), while any change of the model moves readings by far more than
+    # the 1e-9 allowed here (a 0.01-dB offset, a re-ordered random draw: whole dB).
     g = json.loads(GOLDEN.read_text())["readings"]
     ch = AfarChannel((30.0, -40.0), seed=1234)
     tw = ReadingTwin(ch)
@@ -54,7 +57,7 @@ def test_afar_readings_are_bit_identical_to_before_the_interface():
     assert set(r) == set(g)
     for k, v in g.items():
         got = np.nan_to_num(np.asarray(r[k], float), nan=-999.0)
-        assert np.array_equal(got, np.asarray(v, float)), k
+        np.testing.assert_allclose(got, np.asarray(v, float), rtol=1e-12, atol=1e-9, err_msg=k)
 
 
 def test_afar_by_name_flies_the_same_mission_as_the_default():
