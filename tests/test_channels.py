@@ -41,7 +41,7 @@ class WrongShape(ChannelModel):
 
 
 # --- afar: the default, bit-identical
-def test_afar_readings_are_bit_identical_to_before_the_interface():
+def test_afar_readings_are_the_ones_from_before_the_interface():
     # The golden readings were written by the code before sim/channels existed (same seed, same path): every
     # value must match (NaN stored as -999), so the calibrated twin's results did not move. To the last few
     # bits, not bit for bit: numpy's exp/log take another SIMD path on another CPU (measured: up to 4e-13 dB
