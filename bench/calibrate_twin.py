@@ -115,6 +115,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
     (Gaussian spread ``std`` around the mean) or blocked (``block_db`` further down, spread ``block_std``),
     blocked with a probability that falls with the elevation angle (logistic in degrees: the air-to-ground
     line-of-sight model). Shared: exponent, the pattern's null depth and sharpness, the mixture; per flight: the link.
+    A design's ``pat_extra`` (dB per reading) is a fixed pattern added to the mean (bench/pattern_study.py).
     Clean readings are measurements, noise-floor readings "weaker than Ec/N0 = -12 dB", saturated readings
     "stronger than the plateau"."""
     from scipy.optimize import minimize
@@ -132,7 +133,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
         idx = np.arange(P.size) % sub == 0
         obs.append({"k": k, "y": y, "clean": clean & idx, "cens": cens & idx, "sat": sat & idx,
                     "ysat": psat - SAT_MARGIN - f["nf"] - f["c0"], "logd": d["logd"], "g": d["ground"],
-                    "pr": d["pr"], "pd": d["pd"], "el": d["el_deg"]})
+                    "pr": d["pr"], "pd": d["pd"], "el": d["el_deg"], "px": d.get("pat_extra", 0.0)})
     K = len(flights)
     names = ["exponent", "depth_db", "sharpness", "log_std", "block_db", "log_block_std", "block_c0", "block_c1",
              "block_c2"]
@@ -144,7 +145,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
 
     def mean(o, v):
         pat = -0.5 * v["depth_db"] * (o["pr"] ** v["sharpness"] + o["pd"] ** v["sharpness"])
-        return v["link"][o["k"]] - 10 * v["exponent"] * o["logd"] + pat + o["g"]
+        return v["link"][o["k"]] - 10 * v["exponent"] * o["logd"] + pat + o["px"] + o["g"]
 
     def nll(x):
         v = unpack(x)
