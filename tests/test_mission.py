@@ -45,14 +45,20 @@ class Scripted(Strategy):
         self.refused.append((leg.lat, leg.lon))
 
 
-def fly(mission, *, t_max=800.0, dt=0.1, faults=None, seed=1):
+def fly(mission, *, t_max=800.0, dt=0.1, faults=None, seed=1, when=None):
+    """Fly ``mission`` on the emulator; ``faults``: {time: action(link)}, ``when``: [(condition(link, veh),
+    action(link))], each fired once, when its time has come or its condition first holds."""
     veh = VehicleSim("tcp:127.0.0.1:0", seed=seed, physics_hz=20)
     link = DirectLink(veh)
     faults = dict(faults or {})
+    when = list(when or [])
     trace = {"status": [], "targets": [], "commands": [], "estimates": [], "controls": [], "tel": []}
     while not mission.done and link.t < t_max:
         for t_f in [t for t in faults if t <= link.t]:
             faults.pop(t_f)(link)
+        for w in [w for w in when if w[0](link, veh)]:
+            when.remove(w)
+            w[1](link)
         tel, st = link.step(dt)
         for x in tel:
             mission.on_telemetry(x)
@@ -189,6 +195,42 @@ def test_config_overrides(tmp_path):
     (tmp_path / "bad.json").write_text("{nope")
     with pytest.raises(ValueError, match="bad.json"):
         config_from_file(tmp_path / "bad.json")
+
+
+def _rtl(link):
+    """Another party (the autopilot itself, or the pilot) selects RTL, mode 6."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+    link.vehicle.handle_message(mav.MAVLink_command_long_message(
+        1, 1, mav.MAV_CMD_DO_SET_MODE, 0, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0), src=(1, 1))
+
+
+def test_an_rtl_during_the_climb_is_never_fought_and_the_vehicle_is_not_armed_again():
+    """A GCS failsafe (or the pilot) switches to RTL while the vehicle climbs to the search altitude (seen on the
+    emulator: the mission then took the landing for ArduPilot's auto-disarm, armed again and took off again, over
+    and over). The mission must yield as it does in the search: no command after the RTL, never armed again once
+    down, and both marks given (the last early, once it has landed)."""
+    m = Mission(Scripted(), {"marks_s": [30.0, 600.0]})
+    state = {"t_rtl": None}
+
+    def climbing(link, veh):
+        st = veh.state()
+        return st.armed and 8.0 < st.alt_m < 20.0   # well under the 40-m search altitude: still climbing
+
+    def rtl(link):
+        state["t_rtl"] = link.t
+        _rtl(link)
+    link, veh, tr = fly(m, t_max=400.0, when=[(climbing, rtl)])
+    assert state["t_rtl"] is not None and m.phase == "done", m.phase
+    t_rtl = state["t_rtl"]
+    assert [s["mode"] for s in tr["status"] if s.get("event") == "takeover"] == ["RTL"]
+    after = [c for c in tr["commands"] if c["t_sent"] > t_rtl + 0.5]   # what was in flight at the RTL aside
+    assert not after, after
+    assert not any(x.get("armed") for x in tr["tel"] if x["t"] > t_rtl and x.get("alt_m", 99.0) < 0.5
+                   and x["t"] > min(y["t"] for y in tr["tel"] if y["t"] > t_rtl and not y.get("armed")))
+    assert not tr["targets"]   # the search never started
+    st = veh.state()
+    assert not st.armed and st.alt_m < 1.0
+    assert len(m.marks_done) == 2 and m.marks_done[600.0].get("early")  # (the 30-s one came during the RTL)
 
 
 def test_the_autopilots_own_rtl_is_never_fought():

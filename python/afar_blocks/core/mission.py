@@ -278,6 +278,14 @@ class Mission:
         tel = self.tel
         if tel is None:
             return
+        mode = tel.get("mode")
+        if tel.get("armed") and mode not in (None, "GUIDED") and _finite(tel.get("alt_m")) and tel["alt_m"] > 1.0:
+            # airborne (so the mission clock runs), and out of GUIDED before the search: the autopilot's failsafe
+            # or fence, or the pilot, has the vehicle during the climb. Yield as in the search: re-arming after
+            # its RTL or LAND would take off again against it (seen on the emulator: a GCS failsafe's RTL in the
+            # climb, the landing, then the mission arming and taking off anew, again and again)
+            self._yield("the climb", mode)
+            return
         if not tel.get("armed") and (not _finite(tel.get("alt_m")) or tel["alt_m"] < 1.0):
             self._set_phase("arm")  # disarmed on the ground (ArduPilot's auto-disarm): start again
             return
@@ -309,12 +317,7 @@ class Mission:
             # The autopilot's own fence or failsafe, or the pilot, took the vehicle out of GUIDED: never fight
             # it (asking for GUIDED again would undo a fence breach's or a lost link's RTL). The search ends;
             # the vehicle comes back under the autopilot's (or the pilot's) control, and the marks still come.
-            self._yielded = mode
-            self._emit("status", self._status("takeover", f"the vehicle left GUIDED for {mode} during the search: "
-                                                          "the mission yields to the autopilot (or the pilot) and "
-                                                          "sends no more commands", mode=mode))
-            self._log({"kind": "takeover", "t": self.t, "t_mission": self._tm(), "mode": mode})
-            self._set_phase("return")
+            self._yield("the search", mode)
             return
         if self.leg is None:
             if self.t < self._hold_until:
@@ -344,12 +347,22 @@ class Mission:
             if self.t > self._hover_until + self.cfg.hover_grace_s:
                 self._finish_leg("hover_timeout")
 
+    def _yield(self, during: str, mode: str):
+        """The vehicle is someone else's (``mode`` is not GUIDED): log the takeover and send no more commands;
+        the return phase waits for the landing and the marks still come."""
+        self._yielded = mode
+        self._emit("status", self._status("takeover", f"the vehicle left GUIDED for {mode} during {during}: "
+                                                      "the mission yields to the autopilot (or the pilot) and "
+                                                      "sends no more commands", mode=mode))
+        self._log({"kind": "takeover", "t": self.t, "t_mission": self._tm(), "mode": mode})
+        self._set_phase("return")
+
     def _phase_return(self):
         if not self._returned:
             self._returned = True
             self.leg = None
             self._control({"mode": "off"})
-            if self.cfg.end_action == "hold":
+            if self.cfg.end_action == "hold" and self._yielded is None:  # never after a takeover
                 self._command("hold", force=True)
                 self._set_phase("done")
                 return
