@@ -21,7 +21,9 @@ from test_sim_rx_usrp import _file_rx, recording  # noqa: F401 - the B210's stan
 from afar_blocks.core.jsonlog import read_jsonl
 
 MISSION = {"search_alt_m": 20.0, "end_action": "land"}
-VEHICLE = {"speed_up": 5.0, "speed_dn": 5.0, "land_speed": 2.0, "land_alt_low": 5.0}
+# ready at once: these tests are about the end of the mission, not ArduCopter's 40-s boot (which the emulator
+# keeps by default and tests/test_emulator_conformance.py checks)
+VEHICLE = {"speed_up": 5.0, "speed_dn": 5.0, "land_speed": 2.0, "land_alt_low": 5.0, "ready_delay_s": 0.0}
 VEHICLE_PARAMS = ["WPNAV_SPEED_UP=500", "WPNAV_SPEED_DN=500", "LAND_SPEED=200", "LAND_ALT_LOW=500"]
 DURATION_S = 8.0
 # the mission clock at landing: take-off (20 m at 5 m/s, plus the arm and GUIDED round trips) + search + landing
@@ -41,6 +43,9 @@ def _check_early_marks(out, *, summary=True):
         assert e["t_mission"] < LANDED_BY_S and e["mark_s"] == mark_s
     phases = [r["to"] for r in recs if r["kind"] == "phase"]
     assert phases[-1] == "done"
+    # flown as planned: one climb into the search, the autopilot never took over (a GCS failsafe's RTL, say)
+    assert phases.count("takeoff") == 1 and "search" in phases, phases
+    assert not [r for r in recs if r["kind"] == "takeover"]
     assert recs[-1]["kind"] == "end" and recs[-1]["done"] is True
     if summary:
         s = json.loads((out / "summary.json").read_text())
@@ -81,9 +86,10 @@ def test_iq_level_mission_with_the_built_in_emulator_ends_on_landing(repo, venv_
 
 
 def test_iq_level_mission_against_an_external_autopilot_ends_on_landing(repo, venv_python, tmp_path):
-    """afar_vehicle_sim where SITL would be, 4x faster than real time, on its own clock."""
+    """afar_vehicle_sim where SITL would be, 3x faster than real time, on its own clock (the bridge's 1-Hz GCS
+    heartbeat is then 3 s apart on the vehicle's clock, 2 s inside the 5-s FS_GCS_TIMEOUT it sets; at 4x, 1 s)."""
     veh = subprocess.Popen([venv_python, str(repo / "apps" / "afar_vehicle_sim"), "--listen", "tcp:127.0.0.1:0",
-                            "--speedup", "4", *[a for p in VEHICLE_PARAMS for a in ("--param", p)]],
+                            "--speedup", "3", *[a for p in VEHICLE_PARAMS for a in ("--param", p)]],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         m = re.search(r"serving MAVLink on (tcp:127\.0\.0\.1:\d+)", veh.stdout.readline())
@@ -98,12 +104,15 @@ def test_iq_level_mission_against_an_external_autopilot_ends_on_landing(repo, ve
 
 
 def test_rx_usrp_mission_exits_once_done(recording, tmp_path):  # noqa: F811 - the fixture imported above
-    """afar_rx_usrp --autopilot on the host's clock, the vehicle emulator 5x faster than real time: no
-    --duration, and it returns by itself once the vehicle has landed, with both marks given early."""
+    """afar_rx_usrp --autopilot on the host's clock, the vehicle emulator on it too, as a real autopilot: no
+    --duration, and it returns by itself once the vehicle has landed, with both marks given early. (Not faster
+    than real time: the bridge sets ArduPilot's FS_GCS_TIMEOUT of 5 s and beats at 1 Hz of wall clock, which a
+    vehicle 5x faster sees every 5 s of its own; its GCS failsafe then tripped now and then, an RTL in the
+    climb.)"""
     from afar_blocks.apps import rx_usrp
-    from afar_blocks.core.clock import ScaledClock
+    from afar_blocks.core.clock import WallClock
     from afar_blocks.sim.vehicle import VehicleSim
-    veh = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(5.0), seed=1, **VEHICLE).start()
+    veh = VehicleSim("tcp:127.0.0.1:0", clock=WallClock(), seed=1, **VEHICLE).start()
     cfg = tmp_path / "short.json"
     cfg.write_text(json.dumps({"mission": dict(MISSION, end_s=DURATION_S)}))
     out = tmp_path / "flight"
