@@ -103,6 +103,21 @@ def pattern_parts(f, d, ch):
     return np.abs(np.sin(el_r)), np.abs(np.sin(el_d))
 
 
+def prepare(f, ref, c0, base):
+    """A flight made ready for :func:`tobit_fit`: its C0, plateau and noise floor set on ``f``, its design
+    (with the pattern's |sin| parts) returned. ``ref``: :func:`sounder_reference`; ``base``: channel params."""
+    f["c0"] = c0
+    a = f["air"]
+    f["psat"] = float(np.percentile(f["P"][a], 99.9))
+    f["nf"] = noise_floor(f, ref)
+    if not np.isfinite(f["nf"]):  # no noise-only readings (the emulator): put the floor far below
+        f["nf"] = float(np.min(f["P"][a]) - 40.0)
+    ch = chmod.AfarChannel(f["rover"], base, seed=0)
+    d = design(f, ch)
+    d["pr"], d["pd"] = pattern_parts(f, d, ch)
+    return d
+
+
 def consistent(f, P):
     """Clean readings whose power the sounder's physics allows: a quality >= 66 needs Ec/N0 > ~-3 dB, so
     a power more than 5 dB below (noise floor + C0) is a receiver artefact (two flights show many: power
@@ -181,6 +196,7 @@ def tobit_fit(flights, datas, fixed=None, sub=3):
             "std_db": float(np.exp(v["log_std"])), "block_db": float(v["block_db"]),
             "block_std_db": float(np.exp(v["log_block_std"])), "block_c0": float(v["block_c0"]),
             "block_c1": float(v["block_c1"]), "block_c2": float(v["block_c2"]), "link_db": [float(u) for u in v["link"]], "nll": float(res.fun),
+            "n_obs": int(sum(o[c].sum() for o in obs for c in ("clean", "cens", "sat"))),
             "converged": bool(res.success)}, None
 
 
@@ -332,18 +348,7 @@ def main(argv=None):
     print(f"sounder model: noise-only median power {ref['noise_med']:.1f} dB, clean at Ec/N0 0 dB "
           f"{ref['clean0']:.1f} dB (C0 = {c0:.1f} dB)")
 
-    datas = []
-    for f in testbed + emulator:
-        f["c0"] = c0
-        a = f["air"]
-        f["psat"] = float(np.percentile(f["P"][a], 99.9))
-        f["nf"] = noise_floor(f, ref)
-        if not np.isfinite(f["nf"]):  # no noise-only readings (the emulator): put the floor far below
-            f["nf"] = float(np.min(f["P"][a]) - 40.0)
-        ch = chmod.AfarChannel(f["rover"], base, seed=0)
-        d = design(f, ch)
-        d["pr"], d["pd"] = pattern_parts(f, d, ch)
-        datas.append(d)
+    datas = [prepare(f, ref, c0, base) for f in testbed + emulator]
     dt = datas[:len(testbed)]
     de_ = datas[len(testbed):]
 

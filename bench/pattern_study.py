@@ -35,10 +35,6 @@ from afar_blocks.core import flightlog, paths  # noqa: E402
 from afar_blocks.core.pathloss import ElevationPattern  # noqa: E402
 from afar_blocks.sim import channel as chmod  # noqa: E402
 
-# tobit_fit's parameter order: exponent, depth_db, sharpness, log_std, block_db, log_block_std, block_c0..c2
-SHARED_MIXTURE = (4, 5, 6, 7, 8)
-
-
 def prepare(data_dir):
     recs = [ct.load(p) for p in flightlog.list_flights(data_dir)]
     testbed = [f for f in recs if "emulator" not in f["name"]]
@@ -46,16 +42,9 @@ def prepare(data_dir):
     ref = ct.sounder_reference(-30.0)
     c0 = ref["clean0"] - ref["noise_med"]
     knots = ElevationPattern.from_config("afar")
-    datas = []
-    for f in testbed:
-        f["c0"] = c0
-        f["psat"] = float(np.percentile(f["P"][f["air"]], 99.9))
-        f["nf"] = ct.noise_floor(f, ref)
-        ch = chmod.AfarChannel(f["rover"], base, seed=0)
-        d = ct.design(f, ch)
-        d["pr"], d["pd"] = ct.pattern_parts(f, d, ch)
+    datas = [ct.prepare(f, ref, c0, base) for f in testbed]
+    for d in datas:
         d["knots"] = knots(np.radians(d["el_deg"]))
-        datas.append(d)
     return testbed, datas
 
 
@@ -83,18 +72,6 @@ def shared_of(res):
             6: res["block_c0"], 7: res["block_c1"], 8: res["block_c2"]}
 
 
-def n_obs(flights, datas, sub):
-    n = 0
-    for f, d in zip(flights, datas):
-        m = d["mask"]
-        P, Q = f["P"][m], f["Q"][m]
-        keep = np.arange(P.size) % sub == 0
-        clean = (Q >= ct.Q_CLEAN) & ct.consistent(f, P)
-        cens = (Q < ct.Q_NOISE) & (P < f["nf"] + 6.0)
-        n += int(((clean | cens) & keep).sum())
-    return n
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=None, help="folder of flight records (default: the shared testbed)")
@@ -104,12 +81,13 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     t0 = time.time()
     flights, datas = prepare(Path(a.data) if a.data else paths.testbed_dir())
-    N = n_obs(flights, datas, a.sub)
-    out = {"sub": a.sub, "readings": N, "pooled": {}, "lofo": {}}
-    print(f"{len(flights)} flights, {N} readings in the likelihood (every {a.sub}th)")
+    out = {"sub": a.sub, "pooled": {}, "lofo": {}}
     for kind in ("power", "knots"):
         r = fit(flights, datas, kind, a.sub)
         out["pooled"][kind] = r
+        N = out["readings"] = r["n_obs"]   # the same readings under either pattern
+        if kind == "power":
+            print(f"{len(flights)} flights, {N} readings in the likelihood (every {a.sub}th)")
         print(f"pooled {kind:12s} nll {r['nll']:11.1f} ({r['nll'] / N:.4f} per reading)  exponent {r['exponent']:.2f}  "
               f"null {r['depth_db']:5.1f} dB ^{r['sharpness']:4.1f}  clear std {r['std_db']:.1f}  blocked "
               f"-{r['block_db']:.1f} dB  converged {r['converged']}")
