@@ -225,8 +225,8 @@ def test_an_rtl_during_the_climb_is_never_fought_and_the_vehicle_is_not_armed_ag
     assert [s["mode"] for s in tr["status"] if s.get("event") == "takeover"] == ["RTL"]
     after = [c for c in tr["commands"] if c["t_sent"] > t_rtl + 0.5]   # what was in flight at the RTL aside
     assert not after, after
-    assert not any(x.get("armed") for x in tr["tel"] if x["t"] > t_rtl and x.get("alt_m", 99.0) < 0.5
-                   and x["t"] > min(y["t"] for y in tr["tel"] if y["t"] > t_rtl and not y.get("armed")))
+    t_down = min(x["t"] for x in tr["tel"] if x["t"] > t_rtl and not x.get("armed"))   # disarmed by the RTL
+    assert not any(x.get("armed") for x in tr["tel"] if x["t"] > t_down)   # and never armed again
     assert not tr["targets"]   # the search never started
     st = veh.state()
     assert not st.armed and st.alt_m < 1.0
@@ -237,18 +237,12 @@ def test_the_autopilots_own_rtl_is_never_fought():
     """ArduPilot's fence breach or GCS failsafe switches GUIDED -> RTL by itself (the fence and gcs-failsafe SITL
     captures). The mission must not ask for GUIDED again (that would undo the failsafe): it yields, sends no
     more commands or targets, and the vehicle comes home and lands under the autopilot; the marks still come."""
-    from pymavlink.dialects.v20 import ardupilotmega as mav
     m = Mission(Scripted(), {"marks_s": [30.0, 600.0]})
-
-    def failsafe(link):  # another party (the autopilot itself, or the pilot) selects RTL, mode 6
-        link.vehicle.handle_message(mav.MAVLink_command_long_message(
-            1, 1, mav.MAV_CMD_DO_SET_MODE, 0, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0), src=(1, 1))
-
     state = {"t_rtl": None}
 
     def at_search(link):
         state["t_rtl"] = link.t
-        failsafe(link)
+        _rtl(link)
     # first reach the search, then the RTL: a fault callback fires once its time has come
     link, veh, tr = fly(m, t_max=900.0, faults={120.0: at_search})
     assert state["t_rtl"] is not None and m.phase == "done", m.phase
