@@ -53,6 +53,9 @@ class Client:
 @pytest.fixture
 def sim():
     v = VehicleSim("tcp:127.0.0.1:0", clock=ScaledClock(K), ready_delay_s=0).start()
+    # ready at once means after the vehicle's first loop, which sets the EKF origin from the first fix: a
+    # command before it races that loop (arming then fails, "AHRS: waiting for home", as ArduCopter answers)
+    assert wait_until(v._origin_set, wall(1))
     c = Client(v.address)
     try:
         yield v, c
@@ -65,9 +68,8 @@ def test_ardupilot_answers_and_refusals(sim):
     v, c = sim
     R = M
     # without a 3D fix: no arming; a GPS mode is accepted while disarmed (ArduCopter leaves it to the arming
-    # checks), and then arming needs a position estimate too. The GPS goes only once the EKF has its origin
-    # (set from the first fix, at once with ready_delay_s=0): before that ArduCopter says "AHRS: waiting for home"
-    assert wait_until(v._origin_set, wall(1))
+    # checks), and then arming needs a position estimate too. The GPS goes once the EKF has its origin (the
+    # fixture waits for it): before that ArduCopter says "AHRS: waiting for home"
     v.gps_dropout(1e6)
     assert c.cmd(R.MAV_CMD_COMPONENT_ARM_DISARM, 1) == R.MAV_RESULT_FAILED
     assert wait_until(lambda: "Arm: Need 3D Fix" in c.texts(), 2)
