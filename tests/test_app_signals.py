@@ -158,6 +158,29 @@ def _bench(d, ctx):
             lambda: "afar_bench: closed loop" in _read(d / "stderr"))
 
 
+def _bench_workers_starting(d, ctx):
+    # a terminal's Ctrl-C (to the group only, once) while joblib's workers are still starting, importing
+    # joblib: they must not print a KeyboardInterrupt traceback (what a loaded CI machine once showed)
+    cmd, _ = _bench(d, ctx)
+    ctx["group_only"] = True
+    return cmd, lambda: _group_has(ctx.get("pid"), "loky")
+
+
+def _group_has(pgid, word) -> bool:
+    """A process of the group ``pgid`` (other than its leader) with ``word`` in its command line."""
+    if pgid is None:
+        return False
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[2]) == pgid and int(stat.parent.name) != pgid \
+                    and word in (stat.parent / "cmdline").read_bytes().decode(errors="replace"):
+                return True
+        except (OSError, IndexError, ValueError):
+            continue
+    return False
+
+
 def _check_bench(d, out, err, sig):
     assert "no results written" in err
     assert not (d / "bench.json").exists() and not (d / "bench.json.part").exists()
@@ -180,6 +203,7 @@ APPS = {
     "afar_vehicle_sim": (_vehicle_sim, _check_vehicle_sim),
     "afar_monitor": (_monitor, lambda d, o, e, s: (d / "live.png").read_bytes().startswith(b"\x89PNG")),
     "afar_bench": (_bench, _check_bench),
+    "afar_bench (workers starting)": (_bench_workers_starting, _check_bench),
 }
 
 
@@ -195,19 +219,22 @@ def _group_alive(pgid) -> bool:
 @pytest.mark.parametrize("app", list(APPS))
 def test_app_stops_cleanly_on_signal(app, sig, tmp_path, recording, venv_python):  # noqa: F811 - the fixture
     start, check = APPS[app]
-    cmd, ready = start(tmp_path, {"py": venv_python, "recording": recording})
+    ctx = {"py": venv_python, "recording": recording}
+    cmd, ready = start(tmp_path, ctx)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(tmp_path / "stdout", "w") as fo, open(tmp_path / "stderr", "w") as fe:
         proc = subprocess.Popen(cmd, stdout=fo, stderr=fe, stdin=subprocess.DEVNULL, cwd=str(REPO), env=env,
                                 start_new_session=True)
+    ctx["pid"] = proc.pid
     try:
         t_end = time.monotonic() + READY_TIMEOUT_S
         while not ready():
             assert proc.poll() is None, f"{app} ended before it was at work: {_read(tmp_path / 'stderr')[-3000:]}"
             assert time.monotonic() < t_end, f"{app} not at work in {READY_TIMEOUT_S:g} s"
             time.sleep(0.1)
-        os.kill(proc.pid, sig)       # as timeout(1) does: the process ...
-        time.sleep(0.2)              # (its handler has run by then: two signals, not one coalesced)
+        if not ctx.get("group_only"):
+            os.kill(proc.pid, sig)   # as timeout(1) does: the process ...
+            time.sleep(0.2)          # (its handler has run by then: two signals, not one coalesced)
         os.killpg(proc.pid, sig)     # ... and its process group
         rc = proc.wait(STOP_TIMEOUT_S)
     finally:

@@ -214,6 +214,17 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
 
 
 _CHILDREN = set()  # afar_sim processes of --iq-subset running now
+_ENDED = set()     # those of them already told to stop
+_STOPPING = threading.Event()  # set by main() on a stop signal: the run's thread starts nothing more, writes nothing
+
+
+class _Stopped(Exception):
+    """The run's thread saw the stop (see _STOPPING)."""
+
+
+def _check_stop() -> None:
+    if _STOPPING.is_set():
+        raise _Stopped
 
 
 # ------------------------------------------------------------------------------------------------ campaigns
@@ -287,11 +298,14 @@ def run_local(tasks, jobs: int, backend: str, progress: Progress) -> list:
     n_jobs = os.cpu_count() if jobs in (-1, 0) else max(1, int(jobs))
     block = max(4 * n_jobs, 8)
     out = []
+    _check_stop()
     with Parallel(n_jobs=n_jobs, backend=backend) as par:
         for i in range(0, len(tasks), block):
+            _check_stop()
             part = tasks[i:i + block]
             out += par(delayed(_closed_one)(*t) for t in part)
             progress.update(len(part))
+    _check_stop()  # the workers of a stopped run may still have finished their block: it is dropped all the same
     return out
 
 
@@ -317,6 +331,7 @@ def run_on_dask(tasks, scheduler, progress: Progress, *, retries: int = 2) -> tu
         index = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(futs)
         for f in as_completed(futs):
+            _check_stop()  # a stopped campaign: the client's close cancels the rest
             out[index[f.key]] = f.result()
             progress.update(1)
         return out, meta
@@ -395,6 +410,7 @@ def _iq_one(seed: int, strategy: str, marks) -> list[dict]:
     import subprocess
     import tempfile
     from ..core.paths import repo_dir
+    _check_stop()
     with tempfile.TemporaryDirectory(prefix="afar_bench_iq_") as tmp:
         cmd = [sys.executable, str(repo_dir() / "apps" / "afar_sim"), "--iq", "--preset", strategy, "--seed",
                str(seed), "--marks", ",".join(f"{m:g}" for m in marks), "--zmq", "none", "-q", "-o", tmp]
@@ -649,6 +665,7 @@ def _write_json(path, obj):
     from ..core.jsonlog import _jsonable
     if not path:
         return
+    _check_stop()  # a stopped run writes no results, not even ones that were complete when the stop came
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".part")  # whole or not at all: a stop mid-write leaves no half file
@@ -658,7 +675,7 @@ def _write_json(path, obj):
 
 def main(argv=None) -> int:
     from ..core.paths import testbed_dir
-    from .common import EXIT_STATUS, StopFlag, stopped_line
+    from .common import EXIT_STATUS, StopFlag, children_ignore_stop_signals, stopped_line
     ap = argparse.ArgumentParser(prog="afar_bench", description=__doc__.split("\n")[0], epilog=EXIT_STATUS)
     sub = ap.add_subparsers(dest="cmd", required=True)
     o = sub.add_parser("offline", help="every flight record of a folder through max, mle, paper and default")
@@ -709,14 +726,17 @@ def main(argv=None) -> int:
     # from this thread (ImportError: partially initialized module)
     import joblib  # noqa: F401
     from joblib.externals.loky import reusable_executor  # noqa: F401
+    # the workers leave the stop to this process: a signal to the group must not reach one mid-import
+    children_ignore_stop_signals()
     with StopFlag(prog="afar_bench") as stop:
         th = threading.Thread(target=_work, name="afar-bench-run")
         th.start()
         while th.is_alive():
             if stop.wait(0.2):
+                # until the run's thread ends: workers it was starting as the signal came are ended as well
+                _STOPPING.set()
                 _end_workers()
-                break
-        th.join()
+                th.join(0.2)
     if stop:
         print(f"{stopped_line('afar_bench', stop)}: no results written", file=sys.stderr)
         return 0
@@ -740,7 +760,9 @@ def _end_workers():
     if ex is not None:
         ex.shutdown(wait=False, kill_workers=True)
     for proc in list(_CHILDREN):
-        proc.terminate()
+        if proc not in _ENDED:  # once: afar_sim takes a second SIGTERM, later than 2 s, as "exit at once"
+            _ENDED.add(proc)
+            proc.terminate()
 
 
 if __name__ == "__main__":

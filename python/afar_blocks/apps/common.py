@@ -110,6 +110,35 @@ class StopFlag:
         return self.event.wait(timeout)
 
 
+_CHILDREN_IGNORE = []
+
+
+def children_ignore_stop_signals() -> None:
+    """Every process this one forks from now on starts with SIGINT, SIGTERM and SIGHUP ignored, and keeps them
+    ignored through exec: the stop is this process's to decide, and it ends its children itself.
+
+    For worker pools (joblib's loky forks and then execs a fresh interpreter, and ends its workers with
+    SIGKILL). A Ctrl-C, or ``timeout``, systemd or a terminal signalling the whole process group, reaches the
+    workers too. A worker halfway through importing joblib then printed a KeyboardInterrupt traceback on the
+    app's stderr, and a worker killed by a SIGTERM before the app had noticed its own made loky log a
+    TerminatedWorkerError, although the app stopped cleanly. Python keeps a signal ignored that was ignored
+    when it started (it puts its KeyboardInterrupt handler only over the default action), so a worker started
+    this way never sees the group's signal. Subprocesses (``subprocess`` runs no fork hooks) are not concerned:
+    they handle their own stop."""
+    if _CHILDREN_IGNORE:
+        return
+
+    def _in_child():
+        for sig in STOP_SIGNALS:
+            try:
+                signal.signal(sig, signal.SIG_IGN)
+            except (ValueError, OSError):  # not the main interpreter's main thread: leave it as it is
+                pass
+
+    os.register_at_fork(after_in_child=_in_child)
+    _CHILDREN_IGNORE.append(_in_child)
+
+
 def stopped_line(prog: str, stop: StopFlag) -> str:
     """What an app says on stderr when a signal stopped it."""
     return f"{prog}: stopped by {stop.signame or 'a signal'}"
