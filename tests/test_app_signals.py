@@ -79,7 +79,7 @@ def _sim_iq(d, ctx):
             lambda: _lines(d / "out" / "readings.csv", 4))
 
 
-def _check_sim(d, out, err, sig, level):
+def _check_sim(d, out, err, sig, level, min_rows=3):
     o = d / "out"
     recs = _valid_jsonl(o / "mission.jsonl")
     assert recs[0]["kind"] == "run" and recs[0]["level"] == level
@@ -90,7 +90,7 @@ def _check_sim(d, out, err, sig, level):
     json.loads((o / "estimates.json").read_text())
     json.loads((o / "path.geojson").read_text())
     if level == "iq":
-        _valid_csv(o / "readings.csv", 3)
+        _valid_csv(o / "readings.csv", min_rows)
         assert f"continue with: afar_sim --resume {o / 'mission.jsonl'}" in out
 
 
@@ -166,6 +166,13 @@ def _bench_workers_starting(d, ctx):
     return cmd, lambda: _group_has(ctx.get("pid"), "loky")
 
 
+def _sim_iq_sounder_starting(d, ctx):
+    # the same for afar_sim's sounder process: a Ctrl-C to the group while it is still importing GNU Radio
+    cmd, _ = _sim_iq(d, ctx)
+    ctx["group_only"] = True
+    return cmd, lambda: _group_has(ctx.get("pid"), "sounder_process")
+
+
 def _group_has(pgid, word) -> bool:
     """A process of the group ``pgid`` (other than its leader) with ``word`` in its command line."""
     if pgid is None:
@@ -195,6 +202,8 @@ def _read(path):
 
 APPS = {
     "afar_sim --iq": (_sim_iq, lambda d, o, e, s: _check_sim(d, o, e, s, "iq")),
+    "afar_sim --iq (sounder starting)": (_sim_iq_sounder_starting,
+                                         lambda d, o, e, s: _check_sim(d, o, e, s, "iq", min_rows=0)),
     "afar_sim --readings": (_sim_readings, lambda d, o, e, s: _check_sim(d, o, e, s, "readings")),
     "afar_rx_usrp": (_rx_usrp, _check_rx_usrp),
     "afar_record": (_record, lambda d, o, e, s: _valid_sigmf(d / "rec")),

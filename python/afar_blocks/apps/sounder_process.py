@@ -34,12 +34,22 @@ HWM = 8  # messages (of one work call's samples each) queued between the twin an
 
 
 def _die_with_parent():
-    """In the child before exec: SIGTERM when the parent goes, however it goes (Linux prctl)."""
+    """In the child before exec: SIGTERM when the parent goes, however it goes (Linux prctl); and the stop
+    signals ignored from the start (kept through exec), not only once main() has set its own: a Ctrl-C, a
+    hang-up or a SIGTERM to the whole process group that came while the child was importing GNU Radio killed
+    it (a KeyboardInterrupt traceback), and the parent then failed ("the sounder process did not start")
+    instead of stopping cleanly. The parent ends the child itself; main() checks that the parent (--parent)
+    is still there, should its death signal have come during that window."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        try:
+            signal.signal(sig, signal.SIG_IGN)
+        except (ValueError, OSError):
+            pass
 
 
 class _Relay(gr.basic_block):
@@ -76,7 +86,8 @@ class RemoteSounder(gr.hier_block2):
         env = dict(os.environ)
         env.setdefault("OPENBLAS_NUM_THREADS", "1")
         self.proc = subprocess.Popen([sys.executable, "-m", "afar_blocks.apps.sounder_process", "--samples",
-                                      self.samples_ep, "--meas", self.meas_ep, "--samp-rate", repr(float(samp_rate))],
+                                      self.samples_ep, "--meas", self.meas_ep, "--samp-rate", repr(float(samp_rate)),
+                                      "--parent", str(os.getpid())],
                                      stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=env, preexec_fn=_die_with_parent)
         line = self.proc.stdout.readline()  # "ready" once its sockets are bound
@@ -152,6 +163,7 @@ def main(argv=None) -> int:
     p.add_argument("--samples", required=True, help="ZMQ endpoint of the samples (the parent's PUSH socket)")
     p.add_argument("--meas", required=True, help="ZMQ endpoint to bind for the readings (PUSH)")
     p.add_argument("--samp-rate", type=float, default=2e6)
+    p.add_argument("--parent", type=int, default=None, help="the parent's pid: gone, this process ends too")
     a = p.parse_args(argv)
     tb = gr.top_block("afar_sounder_process")
     src = zeromq.pull_source(gr.sizeof_gr_complex, 1, a.samples, 100, True, HWM)
@@ -164,7 +176,7 @@ def main(argv=None) -> int:
     tb.connect((snd, 1), nulls[1])
     tb.msg_connect(snd, "meas", fwd, "meas")
     tb.msg_connect(fwd, "meas", out, "in")
-    parent = os.getppid()
+    parent = a.parent if a.parent is not None else os.getppid()
     sock_dir = os.path.dirname(a.meas[len("ipc://"):]) if a.meas.startswith("ipc://") else None
 
     def _stop(*_):
