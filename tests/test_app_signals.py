@@ -286,6 +286,47 @@ def test_a_later_signal_while_stopping_exits_at_once(venv_python):
     assert "stuck: SIGINT again while stopping: exiting now" in r.stderr and "Traceback" not in r.stderr
 
 
+CHILD_SIGNALS = """
+import os, signal, sys, threading
+from afar_blocks.apps.common import children_ignore_stop_signals
+
+
+def child_dispositions():
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.set_inheritable(w, True)
+        # exec'd as a fresh interpreter, as loky's workers are: what its signals are at start-up
+        os.execv(sys.executable, [sys.executable, "-c", "import signal, os; os.write(%d, repr([str(signal.getsignal(s)) "
+                 "for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]).encode())" % w])
+    os.close(w)
+    out = os.read(r, 4096).decode()
+    os.waitpid(pid, 0)
+    return out
+
+
+print("before", child_dispositions())
+with children_ignore_stop_signals():
+    box = {}
+    th = threading.Thread(target=lambda: box.update(v=child_dispositions()))  # loky forks from its own threads
+    th.start(); th.join()
+    print("inside", box["v"])
+print("after", child_dispositions())
+"""
+
+
+def test_children_forked_inside_the_block_ignore_the_stop_signals_from_start_up(venv_python):
+    """The at-fork rule behind afar_bench's workers: a fresh interpreter exec'd from a fork made inside
+    children_ignore_stop_signals() (from any thread) starts with SIGINT, SIGTERM and SIGHUP ignored (Python then
+    puts no KeyboardInterrupt handler over SIGINT); one forked before or after the block has the defaults."""
+    r = subprocess.run([venv_python, "-c", CHILD_SIGNALS], capture_output=True, text=True, timeout=60, cwd=str(REPO))
+    assert r.returncode == 0, r.stderr
+    lines = dict(line.split(" ", 1) for line in r.stdout.strip().splitlines())
+    ignored = str([str(signal.SIG_IGN)] * 3)
+    assert lines["inside"] == ignored, r.stdout
+    assert lines["before"] == lines["after"] != ignored and "default_int_handler" in lines["before"], r.stdout
+
+
 # -- the B210's stand-in, as a process of its own -----------------------------------------------------------------
 def _stand_in_main(kind, path, argv) -> int:
     """``rx_usrp RECORDING ARGS``: afar_rx_usrp's main() with --autopilot to a vehicle emulator in this process;

@@ -726,9 +726,9 @@ def main(argv=None) -> int:
     # from this thread (ImportError: partially initialized module)
     import joblib  # noqa: F401
     from joblib.externals.loky import reusable_executor  # noqa: F401
+    _STOPPING.clear()
     # the workers leave the stop to this process: a signal to the group must not reach one mid-import
-    children_ignore_stop_signals()
-    with StopFlag(prog="afar_bench") as stop:
+    with children_ignore_stop_signals(), StopFlag(prog="afar_bench") as stop:
         th = threading.Thread(target=_work, name="afar-bench-run")
         th.start()
         while th.is_alive():

@@ -110,12 +110,13 @@ class StopFlag:
         return self.event.wait(timeout)
 
 
-_CHILDREN_IGNORE = []
+_CHILDREN_IGNORE = {"hook": False, "depth": 0}
 
 
-def children_ignore_stop_signals() -> None:
-    """Every process this one forks from now on starts with SIGINT, SIGTERM and SIGHUP ignored, and keeps them
-    ignored through exec: the stop is this process's to decide, and it ends its children itself.
+@contextlib.contextmanager
+def children_ignore_stop_signals():
+    """Inside this block, every process this one forks starts with SIGINT, SIGTERM and SIGHUP ignored, and
+    keeps them ignored through exec: the stop is this process's to decide, and it ends its children itself.
 
     For worker pools (joblib's loky forks and then execs a fresh interpreter, and ends its workers with
     SIGKILL). A Ctrl-C, or ``timeout``, systemd or a terminal signalling the whole process group, reaches the
@@ -124,19 +125,24 @@ def children_ignore_stop_signals() -> None:
     TerminatedWorkerError, although the app stopped cleanly. Python keeps a signal ignored that was ignored
     when it started (it puts its KeyboardInterrupt handler only over the default action), so a worker started
     this way never sees the group's signal. Subprocesses (``subprocess`` runs no fork hooks) are not concerned:
-    they handle their own stop."""
-    if _CHILDREN_IGNORE:
-        return
-
-    def _in_child():
-        for sig in STOP_SIGNALS:
-            try:
-                signal.signal(sig, signal.SIG_IGN)
-            except (ValueError, OSError):  # not the main interpreter's main thread: leave it as it is
-                pass
-
-    os.register_at_fork(after_in_child=_in_child)
-    _CHILDREN_IGNORE.append(_in_child)
+    they handle their own stop. Outside the block (a library caller's later forks) nothing changes."""
+    state = _CHILDREN_IGNORE
+    if not state["hook"]:
+        def _in_child():
+            if state["depth"] <= 0:   # the child has the parent's memory: the block was open at the fork
+                return
+            for sig in STOP_SIGNALS:
+                try:
+                    signal.signal(sig, signal.SIG_IGN)
+                except (ValueError, OSError):  # not the main interpreter's main thread: leave it as it is
+                    pass
+        os.register_at_fork(after_in_child=_in_child)
+        state["hook"] = True
+    state["depth"] += 1
+    try:
+        yield
+    finally:
+        state["depth"] -= 1
 
 
 def stopped_line(prog: str, stop: StopFlag) -> str:
