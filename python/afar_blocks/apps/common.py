@@ -110,6 +110,16 @@ class StopFlag:
         return self.event.wait(timeout)
 
 
+def ignore_stop_signals() -> None:
+    """SIGINT, SIGTERM and SIGHUP ignored from now on (and through exec: a child being started keeps them
+    ignored until its own code sets handlers)."""
+    for sig in STOP_SIGNALS:
+        try:
+            signal.signal(sig, signal.SIG_IGN)
+        except (ValueError, OSError):  # not the main interpreter's main thread: leave it as it is
+            pass
+
+
 _CHILDREN_IGNORE = {"hook": False, "depth": 0}
 
 
@@ -129,13 +139,8 @@ def children_ignore_stop_signals():
     state = _CHILDREN_IGNORE
     if not state["hook"]:
         def _in_child():
-            if state["depth"] <= 0:   # the child has the parent's memory: the block was open at the fork
-                return
-            for sig in STOP_SIGNALS:
-                try:
-                    signal.signal(sig, signal.SIG_IGN)
-                except (ValueError, OSError):  # not the main interpreter's main thread: leave it as it is
-                    pass
+            if state["depth"] > 0:   # the child has the parent's memory: the block was open at the fork
+                ignore_stop_signals()
         os.register_at_fork(after_in_child=_in_child)
         state["hook"] = True
     state["depth"] += 1

@@ -28,6 +28,7 @@ import pmt
 from gnuradio import blocks, gr, zeromq
 
 from ..pmtutil import from_pmt, to_pmt
+from .common import ignore_stop_signals
 
 STATS_KEY = "afar_sounder_stats"
 HWM = 8  # messages (of one work call's samples each) queued between the twin and the sounder
@@ -45,11 +46,7 @@ def _die_with_parent():
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        try:
-            signal.signal(sig, signal.SIG_IGN)
-        except (ValueError, OSError):
-            pass
+    ignore_stop_signals()
 
 
 class _Relay(gr.basic_block):
