@@ -213,8 +213,7 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
     return rows
 
 
-_CHILDREN = set()  # afar_sim processes of --iq-subset running now
-_ENDED = set()     # those of them already told to stop
+_CHILDREN = set()  # afar_sim processes of --iq-subset running now (and not yet told to stop)
 _STOPPING = threading.Event()  # set by main() on a stop signal: the run's thread starts nothing more, writes nothing
 
 
@@ -760,9 +759,8 @@ def _end_workers():
     if ex is not None:
         ex.shutdown(wait=False, kill_workers=True)
     for proc in list(_CHILDREN):
-        if proc not in _ENDED:  # once: afar_sim takes a second SIGTERM, later than 2 s, as "exit at once"
-            _ENDED.add(proc)
-            proc.terminate()
+        _CHILDREN.discard(proc)  # told once: afar_sim takes a second SIGTERM, later than 2 s, as "exit at once"
+        proc.terminate()
 
 
 if __name__ == "__main__":
