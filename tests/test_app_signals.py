@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import psutil
 import pytest
 
 from test_sim_rx_usrp import _file_rx, recording  # noqa: F401 - the B210's stand-in and its recording
@@ -158,32 +159,31 @@ def _bench(d, ctx):
             lambda: "afar_bench: closed loop" in _read(d / "stderr"))
 
 
-def _bench_workers_starting(d, ctx):
-    # a terminal's Ctrl-C (to the group only, once) while joblib's workers are still starting, importing
-    # joblib: they must not print a KeyboardInterrupt traceback (what a loaded CI machine once showed)
-    cmd, _ = _bench(d, ctx)
-    ctx["group_only"] = True
-    return cmd, lambda: _group_has(ctx.get("pid"), "loky")
+def _child_starting(start, word):
+    """``start``, but at work the moment a child process with ``word`` in its command line exists, and the
+    signal then goes to the group only, once, as a terminal's Ctrl-C: the children are still starting
+    (afar_bench's loky workers importing joblib, afar_sim's sounder process importing GNU Radio), and must
+    neither print a traceback nor fail the app's start (what a loaded CI machine once showed)."""
+    def _start(d, ctx):
+        cmd, _ = start(d, ctx)
+        ctx["group_only"] = True
+        return cmd, lambda: _has_child(ctx.get("pid"), word)
+    return _start
 
 
-def _sim_iq_sounder_starting(d, ctx):
-    # the same for afar_sim's sounder process: a Ctrl-C to the group while it is still importing GNU Radio
-    cmd, _ = _sim_iq(d, ctx)
-    ctx["group_only"] = True
-    return cmd, lambda: _group_has(ctx.get("pid"), "sounder_process")
-
-
-def _group_has(pgid, word) -> bool:
-    """A process of the group ``pgid`` (other than its leader) with ``word`` in its command line."""
-    if pgid is None:
+def _has_child(pid, word) -> bool:
+    """A descendant of ``pid`` with ``word`` in its command line."""
+    if pid is None:
         return False
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+    try:
+        kids = psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return False
+    for p in kids:
         try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-            if int(fields[2]) == pgid and int(stat.parent.name) != pgid \
-                    and word in (stat.parent / "cmdline").read_bytes().decode(errors="replace"):
+            if any(word in a for a in p.cmdline()):
                 return True
-        except (OSError, IndexError, ValueError):
+        except (psutil.NoSuchProcess, psutil.AccessDenied):
             continue
     return False
 
@@ -202,7 +202,7 @@ def _read(path):
 
 APPS = {
     "afar_sim --iq": (_sim_iq, lambda d, o, e, s: _check_sim(d, o, e, s, "iq")),
-    "afar_sim --iq (sounder starting)": (_sim_iq_sounder_starting,
+    "afar_sim --iq (sounder starting)": (_child_starting(_sim_iq, "sounder_process"),
                                          lambda d, o, e, s: _check_sim(d, o, e, s, "iq", min_rows=0)),
     "afar_sim --readings": (_sim_readings, lambda d, o, e, s: _check_sim(d, o, e, s, "readings")),
     "afar_rx_usrp": (_rx_usrp, _check_rx_usrp),
@@ -212,7 +212,7 @@ APPS = {
     "afar_vehicle_sim": (_vehicle_sim, _check_vehicle_sim),
     "afar_monitor": (_monitor, lambda d, o, e, s: (d / "live.png").read_bytes().startswith(b"\x89PNG")),
     "afar_bench": (_bench, _check_bench),
-    "afar_bench (workers starting)": (_bench_workers_starting, _check_bench),
+    "afar_bench (workers starting)": (_child_starting(_bench, "loky"), _check_bench),
 }
 
 
@@ -297,8 +297,8 @@ def child_dispositions():
     if pid == 0:
         os.set_inheritable(w, True)
         # exec'd as a fresh interpreter, as loky's workers are: what its signals are at start-up
-        os.execv(sys.executable, [sys.executable, "-c", "import signal, os; os.write(%d, repr([str(signal.getsignal(s)) "
-                 "for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]).encode())" % w])
+        os.execv(sys.executable, [sys.executable, "-c", "import signal, os; os.write(%d, repr([str(signal."
+                 "getsignal(s)) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)]).encode())" % w])
     os.close(w)
     out = os.read(r, 4096).decode()
     os.waitpid(pid, 0)
