@@ -5,7 +5,13 @@
 The ``two-ray`` model's Ec/N0 (its mean link budget: 14.2 dB at 100 m, free space, ground reflection on eps_r
 15, the fitted antenna pattern) at 40 m altitude, level attitude, plus one frozen draw (seed 0) of its
 5.2 dB / 28 m shadowing field, on a 5 m grid over +-500 m around the rover (axes relative to the rover). A
-stand-in for a ray tracer's or a measured map, in the format a user would bring. ``--seed`` draws another
+stand-in for a ray tracer's or a measured map, in the format a user would bring.
+
+Each node holds the mean power over its 5 x 5 m cell (``--sub`` x ``--sub`` points, averaged in linear
+power), not the value at the node: within ~80 m of the rover the direct and reflected rays beat with a period
+under the grid step (7.7e-4 d^2 m at 3.24 GHz, 40 m over a 1.5 m antenna: 1.9 m at 50 m out), so point samples
+alias that lobing into a false 5..8-dB structure that no receiver averaging over a second of flight sees.
+A measured map or a ray tracer's area average holds the cell mean too. ``--seed`` draws another
 shadowing realisation and ``-o`` writes it elsewhere (fly it with ``--channel field --channel-params
 '{"path": "PATH"}'``): how much the example's figures owe to its one draw.
 """
@@ -17,16 +23,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 from afar_blocks.sim.channels import make_channel  # noqa: E402
-from afar_blocks.sim.channels.field import EXAMPLE_PATH  # noqa: E402
+from afar_blocks.sim.channels.field import EXAMPLE_PATH, cell_mean_map  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 ap.add_argument("--seed", type=int, default=0, help="the shadowing draw (0: the shipped example)")
 ap.add_argument("-o", "--out", default=str(EXAMPLE_PATH))
+ap.add_argument("--sub", type=int, default=20, help="points per cell side for the cell mean (1: point samples)")
 args = ap.parse_args()
 ax = np.arange(-500.0, 500.0 + 1e-9, 5.0)
 ch = make_channel("two-ray", (0.0, 0.0), seed=args.seed, params={"link_ref_db_std": 0.0})
-E, N = np.meshgrid(ax, ax)
-v = ch.ecn0_db(E, N, np.full(E.shape, 40.0))
+v = cell_mean_map(ch, ax, ax, 40.0, sub=args.sub)
 np.savez_compressed(args.out, east_m=ax, north_m=ax, ecn0_db=v.astype(np.float32), relative=np.array(True),
                     alt_m=np.array(40.0))
 print(f"wrote {args.out}: {v.shape}, Ec/N0 {v.min():.1f}..{v.max():.1f} dB")

@@ -11,7 +11,7 @@ import pytest
 from afar_blocks.sim.channel import AfarChannel
 from afar_blocks.sim.channels import (CHANNELS, ChannelError, ChannelModel, ecn0, make_channel, resolve_channel,
                                       split_config)
-from afar_blocks.sim.channels.field import EXAMPLE_PATH, read_field
+from afar_blocks.sim.channels.field import EXAMPLE_PATH, cell_mean_map, read_field
 from afar_blocks.sim.channels.free_space import PARAMS_PATH as FSC_PARAMS
 from afar_blocks.sim.twin_readings import ReadingTwin
 
@@ -204,6 +204,26 @@ def test_field_map_bilinear_npz_csv_and_dbm(tmp_path):
     # the shipped example covers the drone box around any rover
     ex = read_field(EXAMPLE_PATH)
     assert ex["east_m"][0] <= -400 and ex["east_m"][-1] >= 400 and ex["relative"] is True
+
+
+def test_the_example_map_holds_cell_means_not_aliased_point_samples():
+    """Within 50 m of the rover the two rays beat with a period under the 5 m grid step (7.7e-4 d^2 m: 0.3 m at
+    20 m out, 1.9 m at 50 m), so the map's nodes must be cell means, as bench/make_field_example.py makes them."""
+    ex = read_field(EXAMPLE_PATH)
+    ch = make_channel("two-ray", (0.0, 0.0), seed=0, params={"link_ref_db_std": 0.0})
+    i = int(np.searchsorted(ex["east_m"], -50.0))
+    j = int(np.searchsorted(ex["north_m"], -50.0))
+    e, n = ex["east_m"][i:i + 21], ex["north_m"][j:j + 21]
+    cell = cell_mean_map(ch, e, n, 40.0)
+    assert np.abs(ex["values"][j:j + 21, i:i + 21] - cell).max() < 1e-3       # float32 storage
+    assert np.abs(cell_mean_map(ch, e, n, 40.0, sub=40) - cell).max() < 0.1    # converged at 20 x 20 points
+    point = cell_mean_map(ch, e, n, 40.0, sub=1)
+    # point samples alias the lobing: several dB off (|Gamma| ~0.3..0.6 there: +2.3..+4 / -3..-8 dB swings)
+    assert np.sqrt(np.mean((point - cell) ** 2)) > 2.0
+    # far out the lobes are wider than a cell: the two agree up to the shadowing's sub-cell roughness
+    k = int(np.searchsorted(ex["east_m"], 300.0))
+    far = (ex["east_m"][k:k + 5], ex["north_m"][j:j + 5])
+    assert np.sqrt(np.mean((cell_mean_map(ch, *far, 40.0, sub=1) - cell_mean_map(ch, *far, 40.0)) ** 2)) < 2.0
 
 
 def test_bad_field_files_are_named(tmp_path):

@@ -18,8 +18,15 @@ File formats (pick what you have):
 Outside the grid the nearest edge value holds (a map should cover the drone box around every rover: the
 example covers +-500 m). The map is one altitude: ``alt`` only enters through the rover's antenna height in
 the code phase. Per-flight draws: only the receiver's (power offset, oscillator); the map itself is fixed.
+Each node should hold the mean power over its cell, not a point value: a coherent ray sum beats faster than
+any practical grid (the direct and ground-reflected rays at 3.24 GHz, 40 m over a 1.5 m antenna, have a
+period of 7.7e-4 d^2 m: 1.9 m at 50 m out), and point samples alias that lobing into a false structure of
+several dB which no receiver averaging over a second of flight sees. :func:`cell_mean_map` makes such a map
+from any channel model.
+
 The example map: the ``two-ray`` model's mean (free space, ground reflection, antenna pattern) at 40 m plus
-one frozen draw of its 5.2 dB / 28 m shadowing (seed 0), on a 5 m grid (``bench/make_field_example.py``).
+one frozen draw of its 5.2 dB / 28 m shadowing (seed 0), each node the linear-power mean over its 5 x 5 m
+cell, on a 5 m grid (``bench/make_field_example.py``).
 """
 from __future__ import annotations
 
@@ -32,6 +39,27 @@ from . import ChannelModel
 
 EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")
 QUANTITIES = ("ecn0_db", "power_dbm")
+
+
+def cell_mean_map(model, east_m, north_m, alt_m: float, sub: int = 20) -> np.ndarray:
+    """Ec/N0 (dB, (ny, nx)) of ``model`` (any ChannelModel) on the grid ``east_m`` x ``north_m``, each node the
+    mean in linear power over its cell (``sub`` x ``sub`` points; the cell is the grid step around the node,
+    the first axis' step on both sides; ``sub`` 1: the point value)."""
+    east_m = np.asarray(east_m, float)
+    north_m = np.asarray(north_m, float)
+    step_e = float(np.diff(east_m[:2])[0]) if east_m.size > 1 else 0.0
+    step_n = float(np.diff(north_m[:2])[0]) if north_m.size > 1 else step_e
+    if sub < 1:
+        raise ValueError("sub must be at least 1")
+    frac = (np.arange(sub) + 0.5) / sub - 0.5 if sub > 1 else np.zeros(1)
+    oe, on = (a.ravel() for a in np.meshgrid(frac * step_e, frac * step_n))
+    out = np.empty((north_m.size, east_m.size))
+    e = east_m[:, None] + oe[None, :]
+    for i, north in enumerate(north_m):       # one grid row at a time: nx x sub^2 points
+        n = np.broadcast_to(north + on[None, :], e.shape)
+        lin = 10.0 ** (model.ecn0_db(e, n, np.full(e.shape, float(alt_m))) / 10.0)
+        out[i] = 10.0 * np.log10(lin.mean(1))
+    return out
 
 
 def _check_axis(a, name, path):
