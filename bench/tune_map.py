@@ -6,6 +6,9 @@ them.
 
   nice -n 19 .venv/bin/python bench/tune_map.py --seeds 3000:3020 --channels afar,free-space-clipping,two-ray \
       --map '{"a_sd": 0.5}' -o out/bench/tune/a05.json
+
+--keep-samples keeps each flight's samples; --replay F feeds them, open loop, to maps with other options;
+--replay F --misses M describes the posterior of every flight more than M m off at the first mark.
 """
 import argparse
 import json
@@ -61,6 +64,43 @@ def replay(flights, overrides, marks):
     return rows
 
 
+def misses(flights, overrides, mark, over_m):
+    """Open loop at ``mark``: for each flight whose estimate is more than ``over_m`` off, where the posterior's
+    peak is, how far below it the candidate at the rover is (nats) and with what exponent, the posterior
+    mass within 20 m of the rover, and how near the path had come: a confident wrong peak, or a diffuse
+    posterior?"""
+    import threadpoolctl
+    from afar_blocks.core.field import AFAR_FIELD
+    from afar_blocks.core.radio_map import make_radio_map
+    f = AFAR_FIELD.frame
+    out = []
+    with threadpoolctl.threadpool_limits(1):
+        for fl in flights:
+            te, tn = (float(v) for v in f.to_en(*fl["rover"]))
+            s = [x for x in fl["samples"] if x["t_end"] - (fl["t0"] or 0.0) <= mark]
+            rm = make_radio_map("default", overrides)
+            rm._batch_add(s)
+            est = rm.estimate()
+            ee, en = (float(v) for v in f.to_en(est["lat"], est["lon"]))
+            err = float(np.hypot(ee - te, en - tn))
+            if err <= over_m:
+                continue
+            ll, beta = rm.log_posterior()
+            dc = np.hypot(rm.cand_e - te, rm.cand_n - tn)
+            k, ci = int(np.argmax(ll)), int(np.argmin(dc))
+            pe, pn = f.to_en(np.array([x["lat"] for x in s]), np.array([x["lon"] for x in s]))
+            r = {"seed": fl["seed"], "channel": fl["channel"], "err": err,
+                 "peak_err": float(dc[k]), "truth_below_top_nats": float(ll[k] - ll[ci]),
+                 "n_peak": float(beta[k, 1]), "n_truth": float(beta[ci, 1]),
+                 "p_within_20m": float(rm.posterior().ravel()[dc < 20.0].sum()),
+                 "path_min_m": float(np.hypot(pe - te, pn - tn).min())}
+            out.append(r)
+            print(f"  {r['channel']} {r['seed']}: {err:5.0f} m off (peak {r['peak_err']:5.0f} m), the rover's candidate "
+                  f"{r['truth_below_top_nats']:5.1f} nats below the top (exponent {r['n_truth']:.2f}, the top's "
+                  f"{r['n_peak']:.2f}), P(< 20 m) {r['p_within_20m']:.3f}, path came within {r['path_min_m']:.0f} m")
+    return out
+
+
 def offline(overrides, marks):
     """The real records (four testbed flights and AERPAW's emulator flight), replayed with these options."""
     from afar_blocks.core import flightlog
@@ -89,6 +129,8 @@ def main(argv=None):
     ap.add_argument("--keep-samples", action="store_true")
     ap.add_argument("--offline", action="store_true", help="the real records instead of the twin")
     ap.add_argument("--replay", help="a JSON of flights written with --keep-samples: replay their samples open loop")
+    ap.add_argument("--misses", type=float, metavar="M",
+                    help="with --replay: at the first mark, describe the posterior of every flight more than M m off")
     ap.add_argument("-o", "--out", required=True)
     a = ap.parse_args(argv)
     s0, s1 = (int(v) for v in a.seeds.split(":"))
@@ -106,6 +148,11 @@ def main(argv=None):
     if a.replay:
         flights = json.loads(Path(a.replay).read_text())["rows"]
         flights = [r for r in flights if r["channel"] in a.channels.split(",") and s0 <= r["seed"] < s1]
+        if a.misses is not None:
+            rows = misses(flights, ov, marks[0], a.misses)
+            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.out).write_text(json.dumps({"map": ov, "mark_s": marks[0], "over_m": a.misses, "rows": rows}, indent=1))
+            return 0
         rows = replay(flights, ov, marks)
     else:
         tasks = [(s, ch) for ch in a.channels.split(",") for s in range(s0, s1)]
