@@ -11,9 +11,11 @@ Each node holds the mean power over its 5 x 5 m cell (``--sub`` x ``--sub`` poin
 power), not the value at the node: within ~80 m of the rover the direct and reflected rays beat with a period
 under the grid step (7.7e-4 d^2 m at 3.24 GHz, 40 m over a 1.5 m antenna: 1.9 m at 50 m out), so point samples
 alias that lobing into a false 5..8-dB structure that no receiver averaging over a second of flight sees.
-A measured map or a ray tracer's area average holds the cell mean too. ``--seed`` draws another
-shadowing realisation and ``-o`` writes it elsewhere (fly it with ``--channel field --channel-params
-'{"path": "PATH"}'``): how much the example's figures owe to its one draw.
+A measured map or a ray tracer's area average holds the cell mean too.
+
+``--seed`` draws another shadowing realisation (how much the example's figures owe to its one draw),
+``--alt 20,40,70,100`` writes a map with a layer per altitude, and ``-o`` writes it elsewhere; fly it with
+``--channel field --channel-params '{"path": "PATH"}'``.
 """
 import argparse
 import sys
@@ -29,10 +31,12 @@ ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 ap.add_argument("--seed", type=int, default=0, help="the shadowing draw (0: the shipped example)")
 ap.add_argument("-o", "--out", default=str(EXAMPLE_PATH))
 ap.add_argument("--sub", type=int, default=20, help="points per cell side for the cell mean (1: point samples)")
+ap.add_argument("--alt", default="40", help="the map's altitude (m), or several, comma-separated: one layer each")
 args = ap.parse_args()
 ax = np.arange(-500.0, 500.0 + 1e-9, 5.0)
 ch = make_channel("two-ray", (0.0, 0.0), seed=args.seed, params={"link_ref_db_std": 0.0})
-v = cell_mean_map(ch, ax, ax, 40.0, sub=args.sub)
+alts = [float(a) for a in args.alt.split(",")]
+v = cell_mean_map(ch, ax, ax, alts if len(alts) > 1 else alts[0], sub=args.sub)
 np.savez_compressed(args.out, east_m=ax, north_m=ax, ecn0_db=v.astype(np.float32), relative=np.array(True),
-                    alt_m=np.array(40.0))
+                    alt_m=np.array(alts if len(alts) > 1 else alts[0]))
 print(f"wrote {args.out}: {v.shape}, Ec/N0 {v.min():.1f}..{v.max():.1f} dB")

@@ -226,6 +226,37 @@ def test_the_example_map_holds_cell_means_not_aliased_point_samples():
     assert np.sqrt(np.mean((cell_mean_map(ch, *far, 40.0, sub=1) - cell_mean_map(ch, *far, 40.0)) ** 2)) < 2.0
 
 
+def test_a_map_with_an_altitude_axis_is_linear_in_altitude_between_its_layers(tmp_path):
+    """A ray tracer's maps at several heights: layers at 20, 50 and 100 m of a function bilinear in (e, n) and
+    piecewise linear in altitude, so the interpolation must reproduce it exactly; outside, the edge layers."""
+    ax_e = np.array([-400.0, -100.0, 0.0, 50.0, 400.0])
+    ax_n = np.array([-300.0, 0.0, 300.0])
+    alts = np.array([20.0, 50.0, 100.0])
+    E, N = np.meshgrid(ax_e, ax_n)
+    slope = {20.0: 0.0, 50.0: -6.0, 100.0: -9.0}                 # dB added per layer
+    vals = np.stack([_plane(E, N) + slope[h] for h in alts])
+    np.savez(tmp_path / "m3.npz", east_m=ax_e, north_m=ax_n, alt_m=alts, ecn0_db=vals)
+    rows = ["alt_m,east_m,north_m,ecn0_db"] + [f"{h},{e},{n},{_plane(e, n) + slope[h]!r}"
+                                               for h in alts[::-1] for e, n in zip(E.ravel(), N.ravel())]
+    (tmp_path / "m3.csv").write_text("\n".join(rows) + "\n")
+    rng = np.random.default_rng(2)
+    pe, pn = rng.uniform(-400, 400, 60), rng.uniform(-300, 300, 60)
+    h = np.r_[rng.uniform(20, 100, 40), [5.0] * 10, [150.0] * 10]
+    add = np.interp(h, alts, [slope[a] for a in alts])          # np.interp clamps at the ends, as the map does
+    for f in ("m3.npz", "m3.csv"):
+        assert read_field(tmp_path / f)["alt_m"].tolist() == alts.tolist()
+        ch = make_channel({"model": "field", "path": str(tmp_path / f)}, (1000.0, 2000.0), seed=0)
+        assert np.allclose(ch.ecn0_db(1000.0 + pe, 2000.0 + pn, h), _plane(pe, pn) + add, atol=1e-9)
+    # a one-layer map holds at every altitude (its alt_m a scalar: information)
+    np.savez(tmp_path / "m1.npz", east_m=ax_e, north_m=ax_n, alt_m=np.array(40.0), ecn0_db=vals[0])
+    ch = make_channel({"model": "field", "path": str(tmp_path / "m1.npz")}, (0.0, 0.0))
+    assert np.allclose(ch.ecn0_db(pe, pn, h), _plane(pe, pn), atol=1e-9)
+    # cell_mean_map makes a layer per altitude from any model
+    tr = make_channel("two-ray", (0.0, 0.0), seed=0, params={"link_ref_db_std": 0.0})
+    st = cell_mean_map(tr, ax_e, ax_n, [30.0, 60.0], sub=2)
+    assert st.shape == (2, 3, 5) and np.allclose(st[1], cell_mean_map(tr, ax_e, ax_n, 60.0, sub=2))
+
+
 def test_bad_field_files_are_named(tmp_path):
     ax = np.array([0.0, 1.0, 2.0])
     cases = {
@@ -233,14 +264,20 @@ def test_bad_field_files_are_named(tmp_path):
         "shape.npz": dict(east_m=ax, north_m=ax, ecn0_db=np.zeros((2, 3))),
         "nan.npz": dict(east_m=ax, north_m=ax, ecn0_db=np.full((3, 3), np.nan)),
         "axis.npz": dict(east_m=ax[::-1], north_m=ax, ecn0_db=np.zeros((3, 3))),
+        "alt.npz": dict(east_m=ax, north_m=ax, alt_m=np.array([40.0, 20.0]), ecn0_db=np.zeros((2, 3, 3))),
+        "layers.npz": dict(east_m=ax, north_m=ax, alt_m=np.array([20.0, 40.0]), ecn0_db=np.zeros((3, 3))),
     }
     for name, arrays in cases.items():
         np.savez(tmp_path / name, **arrays)
     (tmp_path / "holes.csv").write_text("east_m,north_m,ecn0_db\n0,0,1\n1,0,1\n0,1,1\n")
+    (tmp_path / "holes3.csv").write_text("east_m,north_m,alt_m,ecn0_db\n0,0,20,1\n1,0,20,1\n0,0,40,1\n1,0,40,1\n"
+                                         "0,1,20,1\n1,1,20,1\n0,1,40,1\n")
     (tmp_path / "cols.csv").write_text("x,y,z\n0,0,1\n")
     for name, msg in (("nomap.npz", "lacks a map"), ("shape.npz", "has shape"), ("nan.npz", "non-finite"),
-                      ("axis.npz", "strictly increasing"), ("holes.csv", "regular grid"), ("cols.csv", "header"),
-                      ("absent.npz", "no such field map")):
+                      ("axis.npz", "strictly increasing"), ("alt.npz", "alt_m must be.*strictly increasing"),
+                      ("layers.npz", r"has shape \(3, 3\), the axes say \(2, 3, 3\) \(altitude"),
+                      ("holes.csv", "regular grid"), ("holes3.csv", "regular grid of 2 x 2 x 2"),
+                      ("cols.csv", "header"), ("absent.npz", "no such field map")):
         with pytest.raises(ChannelError, match=f"'field'.*{name}.*{msg}"):
             make_channel({"model": "field", "path": str(tmp_path / name)})
 

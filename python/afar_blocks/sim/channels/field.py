@@ -11,13 +11,16 @@ ENU of ``AFAR_FIELD.frame``, the map then holds for one rover position only), ``
 File formats (pick what you have):
 
 - ``.npz`` (numpy): ``east_m`` (nx,), ``north_m`` (ny,) strictly increasing axes, ``ecn0_db`` or ``power_dbm``
-  (ny, nx); optional scalars ``relative`` (bool) and ``alt_m`` (the altitude the map is for: information);
-- ``.csv``: a header with ``east_m,north_m`` and ``ecn0_db`` or ``power_dbm``, one row per node of a full
-  regular grid, in any order (a ray tracer's or a spreadsheet's export).
+  (ny, nx); optional ``relative`` (bool) and ``alt_m``: a scalar (the altitude a one-layer map is for:
+  information), or an axis (nz,) of at least two strictly increasing altitudes above home, the map then
+  (nz, ny, nx), one layer per altitude (a ray tracer's maps at several heights);
+- ``.csv``: a header with ``east_m,north_m`` and ``ecn0_db`` or ``power_dbm`` (and optionally ``alt_m``), one
+  row per node of a full regular grid, in any order (a ray tracer's or a spreadsheet's export).
 
-Outside the grid the nearest edge value holds (a map should cover the drone box around every rover: the
-example covers +-500 m). The map is one altitude: ``alt`` only enters through the rover's antenna height in
-the code phase. Per-flight draws: only the receiver's (power offset, oscillator); the map itself is fixed.
+Bilinear in the horizontal position, and with an altitude axis linear in altitude between the two layers
+around the drone's. Outside the grid the nearest edge value holds, in altitude too (a map should cover the
+drone box around every rover: the example covers +-500 m; and the altitudes flown). A one-layer map holds at
+every altitude. Per-flight draws: only the receiver's (power offset, oscillator); the map itself is fixed.
 Each node should hold the mean power over its cell, not a point value: a coherent ray sum beats faster than
 any practical grid (the direct and ground-reflected rays at 3.24 GHz, 40 m over a 1.5 m antenna, have a
 period of 7.7e-4 d^2 m: 1.9 m at 50 m out), and point samples alias that lobing into a false structure of
@@ -41,12 +44,14 @@ EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")
 QUANTITIES = ("ecn0_db", "power_dbm")
 
 
-def cell_mean_map(model, east_m, north_m, alt_m: float, sub: int = 20) -> np.ndarray:
-    """Ec/N0 (dB, (ny, nx)) of ``model`` (any ChannelModel) on the grid ``east_m`` x ``north_m``, each node the
-    mean in linear power over its cell (``sub`` x ``sub`` points; the cell is the grid step around the node,
-    the first axis' step on both sides; ``sub`` 1: the point value)."""
+def cell_mean_map(model, east_m, north_m, alt_m, sub: int = 20) -> np.ndarray:
+    """Ec/N0 (dB) of ``model`` (any ChannelModel) on the grid ``east_m`` x ``north_m``, each node the mean in
+    linear power over its cell (``sub`` x ``sub`` points; the cell is the grid step around the node; ``sub`` 1:
+    the point value). ``alt_m`` one altitude: (ny, nx); several: (nz, ny, nx), a layer per altitude."""
     east_m = np.asarray(east_m, float)
     north_m = np.asarray(north_m, float)
+    if np.ndim(alt_m) > 0:
+        return np.stack([cell_mean_map(model, east_m, north_m, float(h), sub) for h in np.ravel(alt_m)])
     step_e = float(np.diff(east_m[:2])[0]) if east_m.size > 1 else 0.0
     step_n = float(np.diff(north_m[:2])[0]) if north_m.size > 1 else step_e
     if sub < 1:
@@ -70,7 +75,8 @@ def _check_axis(a, name, path):
 
 
 def read_field(path) -> dict:
-    """The map in a file: {east_m, north_m, quantity, values (ny, nx), relative (None if the file is silent)}."""
+    """The map in a file: {east_m, north_m, alt_m (the altitude axis, or None for one layer), quantity, values
+    ((ny, nx), or (nz, ny, nx) with an altitude axis), relative (None if the file is silent)}."""
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"{p}: no such field map")
@@ -87,6 +93,8 @@ def read_field(path) -> dict:
             raise ValueError(f"{p}: lacks a map: ecn0_db or power_dbm (has {', '.join(z.files)})")
         e, n, v = z["east_m"], z["north_m"], np.asarray(z[q[0]], float)
         rel = bool(z["relative"]) if "relative" in z.files else None
+        h = np.asarray(z["alt_m"], float) if "alt_m" in z.files else None
+        h = h if h is not None and h.ndim >= 1 and h.size > 1 else None
     elif p.suffix.lower() == ".csv":
         with open(p, newline="") as f:
             rows = list(csv.reader(f))
@@ -96,38 +104,71 @@ def read_field(path) -> dict:
         q = [k for k in QUANTITIES if k in head]
         if "east_m" not in head or "north_m" not in head or not q:
             raise ValueError(f"{p}: header must have east_m, north_m and ecn0_db or power_dbm (has {', '.join(head)})")
-        ci = [head.index(k) for k in ("east_m", "north_m", q[0])]
+        names = ("east_m", "north_m", q[0]) + (("alt_m",) if "alt_m" in head else ())
+        ci = [head.index(k) for k in names]
         try:
             a = np.array([[float(r[i]) for i in ci] for r in rows[1:] if r], float)
         except (ValueError, IndexError) as exc:
-            raise ValueError(f"{p}: a row is not three numbers ({exc})") from exc
+            raise ValueError(f"{p}: a row is not {len(ci)} numbers ({exc})") from exc
+        if a.shape[0] == 0:
+            raise ValueError(f"{p}: no rows under the header")
         e, n = np.unique(a[:, 0]), np.unique(a[:, 1])
-        if a.shape[0] != e.size * n.size:
-            raise ValueError(f"{p}: {a.shape[0]} rows do not fill a regular grid of {e.size} x {n.size} nodes")
-        v = np.full((n.size, e.size), np.nan)
-        v[np.searchsorted(n, a[:, 1]), np.searchsorted(e, a[:, 0])] = a[:, 2]
+        h = np.unique(a[:, 3]) if a.shape[1] == 4 else np.zeros(1)
+        if a.shape[0] != e.size * n.size * h.size:
+            dims = (h.size, n.size, e.size) if a.shape[1] == 4 else (n.size, e.size)
+            raise ValueError(f"{p}: {a.shape[0]} rows do not fill a regular grid of {' x '.join(map(str, dims))} nodes")
+        v = np.full((h.size, n.size, e.size), np.nan)
+        v[np.searchsorted(h, a[:, 3]) if a.shape[1] == 4 else 0,
+          np.searchsorted(n, a[:, 1]), np.searchsorted(e, a[:, 0])] = a[:, 2]
+        h = h if h.size > 1 else None
+        v = v if h is not None else v[0]
         rel = None
     else:
         raise ValueError(f"{p}: a field map is .npz or .csv")
     e = _check_axis(e, "east_m", p)
     n = _check_axis(n, "north_m", p)
-    if v.shape != (n.size, e.size):
+    if h is not None:
+        h = _check_axis(h, "alt_m", p)
+        if v.shape != (h.size, n.size, e.size):
+            raise ValueError(f"{p}: {q[0]} has shape {v.shape}, the axes say ({h.size}, {n.size}, {e.size}) "
+                             "(altitude, north, east)")
+    elif v.shape != (n.size, e.size):
         raise ValueError(f"{p}: {q[0]} has shape {v.shape}, the axes say ({n.size}, {e.size}) (north, east)")
     if not np.all(np.isfinite(v)):
         raise ValueError(f"{p}: {q[0]} has {int((~np.isfinite(v)).sum())} non-finite values (or missing nodes)")
-    return {"east_m": e, "north_m": n, "quantity": q[0], "values": v, "relative": rel}
+    return {"east_m": e, "north_m": n, "alt_m": h, "quantity": q[0], "values": v, "relative": rel}
 
 
-def bilinear(ax_e, ax_n, v, e, n):
-    """``v`` (ny, nx) on the axes, bilinear at (e, n) (arrays); the nearest edge value outside."""
-    e = np.clip(np.asarray(e, float), ax_e[0], ax_e[-1])
-    n = np.clip(np.asarray(n, float), ax_n[0], ax_n[-1])
-    i = np.clip(np.searchsorted(ax_e, e, side="right") - 1, 0, ax_e.size - 2)
-    j = np.clip(np.searchsorted(ax_n, n, side="right") - 1, 0, ax_n.size - 2)
-    fx = (e - ax_e[i]) / (ax_e[i + 1] - ax_e[i])
-    fy = (n - ax_n[j]) / (ax_n[j + 1] - ax_n[j])
-    return ((1 - fx) * (1 - fy) * v[j, i] + fx * (1 - fy) * v[j, i + 1]
-            + (1 - fx) * fy * v[j + 1, i] + fx * fy * v[j + 1, i + 1])
+def _bracket(ax, x):
+    """Per value of x: the index of the axis interval it falls in and its fraction there, clamped to the axis."""
+    x = np.clip(np.asarray(x, float), ax[0], ax[-1])
+    i = np.clip(np.searchsorted(ax, x, side="right") - 1, 0, ax.size - 2)
+    return i, (x - ax[i]) / (ax[i + 1] - ax[i])
+
+
+def interpolate(m: dict, e, n, alt):
+    """The map ``m`` (:func:`read_field`'s, ``values`` already in the wanted quantity) at (e, n, alt): bilinear
+    in (e, n), and linear in altitude between layers when the map has an altitude axis; edge values outside."""
+    v = m["values"]
+    if m.get("alt_m") is None:
+        return bilinear(m["east_m"], m["north_m"], v, e, n)
+    e, n, alt = np.broadcast_arrays(np.asarray(e, float), np.asarray(n, float), np.asarray(alt, float))
+    k, fz = _bracket(m["alt_m"], alt)
+    lo = bilinear(m["east_m"], m["north_m"], v, e, n, layer=k)
+    hi = bilinear(m["east_m"], m["north_m"], v, e, n, layer=k + 1)
+    return (1.0 - fz) * lo + fz * hi
+
+
+def bilinear(ax_e, ax_n, v, e, n, layer=None):
+    """``v`` (ny, nx) on the axes, bilinear at (e, n) (arrays); the nearest edge value outside. ``layer``: v is
+    (nz, ny, nx) and each point is read on its own layer (an index array broadcast with e and n)."""
+    if layer is None:
+        v, layer = v[None], 0
+    e, n, layer = np.broadcast_arrays(np.asarray(e, float), np.asarray(n, float), np.asarray(layer))
+    i, fx = _bracket(ax_e, e)
+    j, fy = _bracket(ax_n, n)
+    return ((1 - fx) * (1 - fy) * v[layer, j, i] + fx * (1 - fy) * v[layer, j, i + 1]
+            + (1 - fx) * fy * v[layer, j + 1, i] + fx * fy * v[layer, j + 1, i + 1])
 
 
 class FieldMap(ChannelModel):
@@ -146,6 +187,7 @@ class FieldMap(ChannelModel):
             v = v - (-174.0 + 10 * np.log10(float(p["chip_rate"])) + float(p["noise_figure_db"]))
         self.grid = v + float(p["offset_db"])
         self.axes = (m["east_m"], m["north_m"])
+        self.alt_axis = m["alt_m"]
         rel = p["relative"] if p["relative"] is not None else m["relative"]
         self.relative = True if rel is None else bool(rel)
         self.map_path = str(p["path"] or EXAMPLE_PATH)
@@ -156,5 +198,6 @@ class FieldMap(ChannelModel):
         n = np.asarray(n, float)
         if self.relative:
             e, n = e - self.rover[0], n - self.rover[1]
-        v = bilinear(self.axes[0], self.axes[1], self.grid, e, n)
+        m = {"east_m": self.axes[0], "north_m": self.axes[1], "alt_m": self.alt_axis, "values": self.grid}
+        v = interpolate(m, e, n, alt)
         return np.broadcast_to(v, np.broadcast(e, n, np.asarray(alt)).shape).copy()
