@@ -41,24 +41,31 @@ def one(seed, channel, overrides, marks, keep=False):
     return out
 
 
-def replay(flights, overrides, marks):
-    """Open loop: the samples each flight measured, fed to a map with these options; error at each mark."""
-    import threadpoolctl
+def _replayed(fl, overrides, mark):
+    """The map with these options fed, open loop, the samples a kept flight had measured by ``mark``: (map,
+    its estimate, those samples, the rover's ENU, the estimate's error in metres)."""
     from afar_blocks.core.field import AFAR_FIELD
     from afar_blocks.core.radio_map import make_radio_map
     f = AFAR_FIELD.frame
+    te, tn = (float(v) for v in f.to_en(*fl["rover"]))
+    s = [x for x in fl["samples"] if x["t_end"] - (fl["t0"] or 0.0) <= mark]
+    rm = make_radio_map("default", overrides)
+    rm._batch_add(s)
+    est = rm.estimate()
+    e, n = (float(v) for v in f.to_en(est["lat"], est["lon"]))
+    return rm, est, s, (te, tn), float(np.hypot(e - te, n - tn))
+
+
+def replay(flights, overrides, marks):
+    """Open loop: the samples each flight measured, fed to a map with these options; error at each mark."""
+    import threadpoolctl
     rows = []
     with threadpoolctl.threadpool_limits(1):
         for fl in flights:
-            te, tn = (float(v) for v in f.to_en(*fl["rover"]))
             out = {"seed": fl["seed"], "channel": fl["channel"]}
             for m in marks:
-                s = [x for x in fl["samples"] if x["t_end"] - (fl["t0"] or 0.0) <= m]
-                rm = make_radio_map("default", overrides)
-                rm._batch_add(s)
-                est = rm.estimate()
-                e, n = (float(v) for v in f.to_en(est["lat"], est["lon"]))
-                out[f"err_{int(m)}"] = float(np.hypot(e - te, n - tn))
+                _, est, _, _, err = _replayed(fl, overrides, m)
+                out[f"err_{int(m)}"] = err
                 out[f"sig_{int(m)}"] = est["sigma_m"]
             rows.append(out)
     return rows
@@ -71,18 +78,11 @@ def misses(flights, overrides, mark, over_m):
     posterior?"""
     import threadpoolctl
     from afar_blocks.core.field import AFAR_FIELD
-    from afar_blocks.core.radio_map import make_radio_map
     f = AFAR_FIELD.frame
     out = []
     with threadpoolctl.threadpool_limits(1):
         for fl in flights:
-            te, tn = (float(v) for v in f.to_en(*fl["rover"]))
-            s = [x for x in fl["samples"] if x["t_end"] - (fl["t0"] or 0.0) <= mark]
-            rm = make_radio_map("default", overrides)
-            rm._batch_add(s)
-            est = rm.estimate()
-            ee, en = (float(v) for v in f.to_en(est["lat"], est["lon"]))
-            err = float(np.hypot(ee - te, en - tn))
+            rm, _, s, (te, tn), err = _replayed(fl, overrides, mark)
             if err <= over_m:
                 continue
             ll, beta = rm.log_posterior()
