@@ -36,7 +36,8 @@ args = ap.parse_args()
 ax = np.arange(-500.0, 500.0 + 1e-9, 5.0)
 ch = make_channel("two-ray", (0.0, 0.0), seed=args.seed, params={"link_ref_db_std": 0.0})
 alts = [float(a) for a in args.alt.split(",")]
-v = cell_mean_map(ch, ax, ax, alts if len(alts) > 1 else alts[0], sub=args.sub)
+alt = alts if len(alts) > 1 else alts[0]          # several: a layer each; one: a one-layer map
+v = cell_mean_map(ch, ax, ax, alt, sub=args.sub)
 np.savez_compressed(args.out, east_m=ax, north_m=ax, ecn0_db=v.astype(np.float32), relative=np.array(True),
-                    alt_m=np.array(alts if len(alts) > 1 else alts[0]))
+                    alt_m=np.array(alt))
 print(f"wrote {args.out}: {v.shape}, Ec/N0 {v.min():.1f}..{v.max():.1f} dB")

@@ -112,16 +112,15 @@ def read_field(path) -> dict:
             raise ValueError(f"{p}: a row is not {len(ci)} numbers ({exc})") from exc
         if a.shape[0] == 0:
             raise ValueError(f"{p}: no rows under the header")
-        e, n = np.unique(a[:, 0]), np.unique(a[:, 1])
-        h = np.unique(a[:, 3]) if a.shape[1] == 4 else np.zeros(1)
+        if a.shape[1] == 3:                      # no alt_m column: one layer
+            a = np.c_[a, np.zeros(a.shape[0])]
+        e, n, h = np.unique(a[:, 0]), np.unique(a[:, 1]), np.unique(a[:, 3])
         if a.shape[0] != e.size * n.size * h.size:
-            dims = (h.size, n.size, e.size) if a.shape[1] == 4 else (n.size, e.size)
+            dims = (h.size, n.size, e.size) if h.size > 1 else (n.size, e.size)
             raise ValueError(f"{p}: {a.shape[0]} rows do not fill a regular grid of {' x '.join(map(str, dims))} nodes")
         v = np.full((h.size, n.size, e.size), np.nan)
-        v[np.searchsorted(h, a[:, 3]) if a.shape[1] == 4 else 0,
-          np.searchsorted(n, a[:, 1]), np.searchsorted(e, a[:, 0])] = a[:, 2]
-        h = h if h.size > 1 else None
-        v = v if h is not None else v[0]
+        v[np.searchsorted(h, a[:, 3]), np.searchsorted(n, a[:, 1]), np.searchsorted(e, a[:, 0])] = a[:, 2]
+        h, v = (h, v) if h.size > 1 else (None, v[0])
         rel = None
     else:
         raise ValueError(f"{p}: a field map is .npz or .csv")
@@ -146,29 +145,25 @@ def _bracket(ax, x):
     return i, (x - ax[i]) / (ax[i + 1] - ax[i])
 
 
-def interpolate(m: dict, e, n, alt):
-    """The map ``m`` (:func:`read_field`'s, ``values`` already in the wanted quantity) at (e, n, alt): bilinear
-    in (e, n), and linear in altitude between layers when the map has an altitude axis; edge values outside."""
+def interpolate(m: dict, e, n, alt=0.0):
+    """The map ``m`` (:func:`read_field`'s, ``values`` already in the wanted quantity) at (e, n, alt), arrays:
+    bilinear in (e, n), and with an altitude axis linear in altitude between the two layers around each point;
+    the nearest edge value outside the axes. A one-layer map ignores ``alt``."""
     v = m["values"]
-    if m.get("alt_m") is None:
-        return bilinear(m["east_m"], m["north_m"], v, e, n)
-    e, n, alt = np.broadcast_arrays(np.asarray(e, float), np.asarray(n, float), np.asarray(alt, float))
-    k, fz = _bracket(m["alt_m"], alt)
-    lo = bilinear(m["east_m"], m["north_m"], v, e, n, layer=k)
-    hi = bilinear(m["east_m"], m["north_m"], v, e, n, layer=k + 1)
-    return (1.0 - fz) * lo + fz * hi
+    layered = m.get("alt_m") is not None
+    if layered:
+        k, fz = _bracket(m["alt_m"], alt)
+    else:
+        v, k, fz = v[None], 0, 0.0
+    e, n, k, fz = np.broadcast_arrays(np.asarray(e, float), np.asarray(n, float), k, fz)
+    i, fx = _bracket(m["east_m"], e)       # the horizontal weights, shared by both layers
+    j, fy = _bracket(m["north_m"], n)
 
+    def on(layer):
+        return ((1 - fx) * (1 - fy) * v[layer, j, i] + fx * (1 - fy) * v[layer, j, i + 1]
+                + (1 - fx) * fy * v[layer, j + 1, i] + fx * fy * v[layer, j + 1, i + 1])
 
-def bilinear(ax_e, ax_n, v, e, n, layer=None):
-    """``v`` (ny, nx) on the axes, bilinear at (e, n) (arrays); the nearest edge value outside. ``layer``: v is
-    (nz, ny, nx) and each point is read on its own layer (an index array broadcast with e and n)."""
-    if layer is None:
-        v, layer = v[None], 0
-    e, n, layer = np.broadcast_arrays(np.asarray(e, float), np.asarray(n, float), np.asarray(layer))
-    i, fx = _bracket(ax_e, e)
-    j, fy = _bracket(ax_n, n)
-    return ((1 - fx) * (1 - fy) * v[layer, j, i] + fx * (1 - fy) * v[layer, j, i + 1]
-            + (1 - fx) * fy * v[layer, j + 1, i] + fx * fy * v[layer, j + 1, i + 1])
+    return (1.0 - fz) * on(k) + fz * on(k + 1) if layered else on(k)
 
 
 class FieldMap(ChannelModel):
@@ -185,9 +180,7 @@ class FieldMap(ChannelModel):
         v = m["values"]
         if q == "power_dbm":
             v = v - (-174.0 + 10 * np.log10(float(p["chip_rate"])) + float(p["noise_figure_db"]))
-        self.grid = v + float(p["offset_db"])
-        self.axes = (m["east_m"], m["north_m"])
-        self.alt_axis = m["alt_m"]
+        self.map = dict(m, values=v + float(p["offset_db"]))
         rel = p["relative"] if p["relative"] is not None else m["relative"]
         self.relative = True if rel is None else bool(rel)
         self.map_path = str(p["path"] or EXAMPLE_PATH)
@@ -198,6 +191,5 @@ class FieldMap(ChannelModel):
         n = np.asarray(n, float)
         if self.relative:
             e, n = e - self.rover[0], n - self.rover[1]
-        m = {"east_m": self.axes[0], "north_m": self.axes[1], "alt_m": self.alt_axis, "values": self.grid}
-        v = interpolate(m, e, n, alt)
+        v = interpolate(self.map, e, n, alt)
         return np.broadcast_to(v, np.broadcast(e, n, np.asarray(alt)).shape).copy()
