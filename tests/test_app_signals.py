@@ -359,3 +359,41 @@ def _stand_in_main(kind, path, argv) -> int:
 
 if __name__ == "__main__":
     sys.exit(_stand_in_main(sys.argv[1], sys.argv[2], sys.argv[3:]))
+
+
+SIGNAL_IN_WAIT = """
+import os, random, signal, sys, threading, time
+from afar_blocks.apps.common import StopFlag
+rng = random.Random(7)
+for i in range(int(sys.argv[1])):
+    stop = StopFlag(prog="race").install()
+    # the signal comes from another thread at a random moment, while the main thread is in stop.wait()
+    threading.Timer(rng.uniform(0.002, 0.02), os.kill, (os.getpid(), signal.SIGTERM)).start()
+    t_end = time.monotonic() + 5.0
+    while not stop and time.monotonic() < t_end:
+        stop.wait(0 if i % 2 else 1e-4)   # both a busy loop and a short sleep
+    assert stop, "the signal did not raise the flag"
+    stop.restore()
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_DFL)
+waiter = StopFlag()
+woken = []
+t = threading.Thread(target=lambda: woken.append(waiter.wait(30.0)))
+t.start()
+time.sleep(0.1)
+t0 = time.monotonic()
+waiter.set()
+t.join(5.0)
+print("rounds done; a waiting thread woke after %.3f s: %s" % (time.monotonic() - t0, woken), flush=True)
+"""
+
+
+def test_a_signal_that_comes_inside_the_wait_never_hangs_the_stop(venv_python):
+    """The first signal is handled in the main thread, wherever it is: also inside ``stop.wait()``. With a
+    threading.Event, the handler's set() waited for the lock that wait() held at that moment, in the same
+    thread, for ever (27 of 40 stops hung with a loop of stop.wait(0)). 200 signals at random moments in a
+    loop of waits must each raise the flag at once; a thread waiting on the flag is woken by set()."""
+    r = subprocess.run([venv_python, "-c", SIGNAL_IN_WAIT, "200"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = re.search(r"woke after ([\d.]+) s: \[True\]", r.stdout)
+    assert m and float(m.group(1)) < 1.0, r.stdout

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import select
 import signal
 import sys
 import textwrap
@@ -36,7 +37,15 @@ class StopFlag:
     (unless one came: then they are ignored while the process ends, see :meth:`restore`)."""
 
     def __init__(self, grace_s: float = 2.0, prog: str = ""):
-        self.event = threading.Event()
+        # Not a threading.Event: its set() takes the lock its wait() holds for a moment on every wake-up, so a
+        # signal handled in that moment (the handler runs in the main thread, inside wait()) waited for a lock
+        # its own thread held, for ever. An app's loop of stop.wait(0.1) rarely hung on SIGTERM (it hung one
+        # CI run's afar_vehicle_sim); a loop of stop.wait(0) hung in 27 stops of 40. The handler now only
+        # assigns and writes one byte to a pipe; the waiters (any thread) select on its read end, which stays
+        # readable once written.
+        self._set = False
+        self._r, self._w = os.pipe()
+        os.set_blocking(self._w, False)
         self.grace_s = float(grace_s)
         self.prog = prog
         self.signum = None
@@ -56,7 +65,7 @@ class StopFlag:
         last moments. Python puts the default action back for every handler of its own as it finalizes (GNU
         Radio's teardown can take a second), so the stop signals are then ignored instead, to the end."""
         for sig, handler in self._old.items():
-            if self.event.is_set():
+            if self._set:
                 signal.signal(sig, signal.SIG_IGN)
             else:
                 signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
@@ -75,10 +84,10 @@ class StopFlag:
 
     def _handler(self, signum, frame):
         now = time.monotonic()
-        if not self.event.is_set():
+        if not self._set:
             self.signum = signum
             self._t_first = now
-            self.event.set()
+            self.set()
             if self._interrupt:
                 raise KeyboardInterrupt
             return
@@ -95,7 +104,7 @@ class StopFlag:
     @contextlib.contextmanager
     def interrupting(self):
         """A block in which a stop signal raises KeyboardInterrupt (raised at once if one came before)."""
-        if self.event.is_set():
+        if self._set:
             raise KeyboardInterrupt
         self._interrupt += 1
         try:
@@ -103,11 +112,35 @@ class StopFlag:
         finally:
             self._interrupt -= 1
 
+    def set(self) -> None:
+        """Raise the flag (what the first signal does; also for a stop the app decides itself). Takes no lock:
+        safe in a signal handler."""
+        self._set = True
+        try:
+            os.write(self._w, b"s")
+        except OSError:  # the pipe is full (written before) or closed: the flag alone is enough then
+            pass
+
     def __bool__(self):
-        return self.event.is_set()
+        return self._set
 
     def wait(self, timeout=None) -> bool:
-        return self.event.wait(timeout)
+        """Block until the flag is raised or ``timeout`` seconds pass (None: no limit); returns the flag."""
+        if self._set or (timeout is not None and timeout <= 0):
+            return self._set
+        try:
+            select.select([self._r], [], [], timeout)  # retried across signals (PEP 475), woken by set()
+        except (OSError, ValueError):  # the pipe closed under us: sleep the time out instead
+            time.sleep(timeout or 0.0)
+        return self._set
+
+    def __del__(self):
+        for fd in (getattr(self, "_r", None), getattr(self, "_w", None)):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
 
 
 def ignore_stop_signals() -> None:
