@@ -108,7 +108,8 @@ documentation: |-
 
     Channel Model: afar (the calibrated channel above), free-space-clipping (AERPAW's emulator: free space and a
     clipping receiver), two-ray (direct and ground-reflected rays, antenna pattern, log-normal shadowing), field
-    (a gridded map from a file), or module:Class of your own (see sim/channels in the README).
+    (a gridded map from a file, or a set of maps: one per flight, by its seed), or module:Class of your own (see
+    sim/channels in the README).
 
     Fault hooks (control port, PMT dicts): {fault: interference, start_s, duration_s, inr_db} adds white
     interference inr_db above the noise; {fault: gap, t_s, n_samples} drops samples (the clock moves on).

@@ -11,7 +11,7 @@ import pytest
 from afar_blocks.sim.channel import AfarChannel
 from afar_blocks.sim.channels import (CHANNELS, ChannelError, ChannelModel, ecn0, make_channel, resolve_channel,
                                       split_config)
-from afar_blocks.sim.channels.field import EXAMPLE_PATH, cell_mean_map, read_field
+from afar_blocks.sim.channels.field import EXAMPLE_PATH, EXAMPLE_SET, cell_mean_map, map_paths, read_field
 from afar_blocks.sim.channels.free_space import PARAMS_PATH as FSC_PARAMS
 from afar_blocks.sim.twin_readings import ReadingTwin
 
@@ -224,6 +224,56 @@ def test_the_example_map_holds_cell_means_not_aliased_point_samples():
     k = int(np.searchsorted(ex["east_m"], 300.0))
     far = (ex["east_m"][k:k + 5], ex["north_m"][j:j + 5])
     assert np.sqrt(np.mean((cell_mean_map(ch, *far, 40.0, sub=1) - cell_mean_map(ch, *far, 40.0)) ** 2)) < 2.0
+
+
+def test_a_set_of_maps_gives_each_mission_one_by_its_seed(tmp_path):
+    """Several maps (a list or a glob; the example is a set of ten shadowing draws): mission seed s flies map
+    s mod K, ``index`` pins one, and a set changes nothing else of the flight's draws (its offset, oscillator,
+    fast-fading seed), so a one-map path flies exactly what it flew before sets existed."""
+    ax = np.array([-500.0, 0.0, 500.0])
+    for k in range(3):
+        np.savez(tmp_path / f"m{k}.npz", east_m=ax, north_m=ax, ecn0_db=np.full((3, 3), 10.0 * k))
+    paths = [str(tmp_path / f"m{k}.npz") for k in range(3)]
+    assert map_paths(str(tmp_path / "m*.npz")) == paths
+    for spec in (paths, str(tmp_path / "m*.npz")):
+        got = [float(make_channel({"model": "field", "path": spec}, (0.0, 0.0), seed=s).ecn0_db(0.0, 0.0, 40.0))
+               for s in range(7)]
+        assert got == [10.0 * (s % 3) for s in range(7)]
+    ch = make_channel({"model": "field", "path": paths, "index": 2}, (0.0, 0.0), seed=3)
+    assert float(ch.ecn0_db(0.0, 0.0, 40.0)) == 20.0 and ch.describe()["map_path"] == paths[2]
+    # a Generator for a seed draws the map from it
+    picks = {float(make_channel({"model": "field", "path": paths}, (0.0, 0.0), seed=np.random.default_rng(s))
+                   .ecn0_db(0.0, 0.0, 40.0)) for s in range(30)}
+    assert picks == {0.0, 10.0, 20.0}
+    one = make_channel({"model": "field", "path": str(EXAMPLE_PATH)}, (30.0, -40.0), seed=20)
+    setk = make_channel("field", (30.0, -40.0), seed=20)            # the example set, map 20 mod 10 = draw 0
+    assert setk.map_path == str(EXAMPLE_PATH) and (one.draw, one.fast_seed) == (setk.draw, setk.fast_seed)
+    with pytest.raises(ChannelError, match="no file matches"):
+        make_channel({"model": "field", "path": str(tmp_path / "none*.npz")}, (0.0, 0.0))
+    with pytest.raises(ChannelError, match="index 3: the path names 3 map"):
+        make_channel({"model": "field", "path": paths, "index": 3}, (0.0, 0.0))
+
+
+def test_the_example_set_is_ten_independent_shadowing_draws_around_one_mean():
+    """The example's ten maps are the two-ray mean plus draws 0..9 of its 5.2 dB shadowing. 150..450 m out, two
+    draws differ by sqrt(2) x 5.2 = 7.4 dB RMS; one draw is 5.2 dB RMS off the shadowing-free mean, the mean of
+    the ten 5.2 / sqrt(10) = 1.6 dB."""
+    paths = map_paths(EXAMPLE_SET)
+    assert [Path(x).name for x in paths] == ["field_example.npz"] + [f"field_example_{k}.npz" for k in range(1, 10)]
+    maps = np.stack([read_field(x)["values"] for x in paths])
+    ex = read_field(EXAMPLE_PATH)
+    E, N = np.meshgrid(ex["east_m"], ex["north_m"])
+    ring = (np.hypot(E, N) > 150) & (np.hypot(E, N) < 450)
+    d = [np.sqrt(np.mean((maps[a] - maps[b])[ring] ** 2)) for a, b in ((0, 1), (2, 3), (4, 5), (6, 7), (8, 9))]
+    assert all(6.0 < x < 9.0 for x in d), d        # 7.4 dB, the 28-m field spans ~10^3 correlation cells there
+    clean = make_channel("two-ray", (0.0, 0.0), seed=0, params={"link_ref_db_std": 0.0,
+                                                                 "shadowing": {"std_db": 0.0}})
+    sub = (slice(None, None, 8), slice(None, None, 8))   # every 8th node: the mean-free check needs few
+    mean0 = cell_mean_map(clean, ex["east_m"][sub[1]], ex["north_m"][sub[0]], 40.0, sub=4)
+    r = ring[sub]
+    one = np.sqrt(np.mean((maps[0][sub] - mean0)[r] ** 2))
+    avg = np.sqrt(np.mean((maps.mean(0)[sub] - mean0)[r] ** 2))
+    assert 4.0 < one < 6.5 and avg < 0.5 * one, (one, avg)
 
 
 def test_a_map_with_an_altitude_axis_is_linear_in_altitude_between_its_layers(tmp_path):

@@ -1,12 +1,14 @@
 """``field``: a gridded map of the received pilot's power, read from a file and interpolated bilinearly in the
 drone's horizontal position, so that a ray tracer's map or a measured one can be flown.
 
-Parameters (the config's ``channel`` section): ``path`` (default: the example map shipped beside this file,
-``field_example.npz``), ``quantity`` (``ecn0_db`` or ``power_dbm``; default: whichever the file has),
-``noise_figure_db`` (only for ``power_dbm``: Ec/N0 = P - (-174 + 10 log10(chip_rate) + NF), the receiver's
-noise in the 125 kHz chip band; default 6 dB, a B210's at 3.2 GHz), ``relative`` (the axes are offsets from
-the rover, so that one map serves every rover draw; default: the file's own flag, else true; false: absolute
-ENU of ``AFAR_FIELD.frame``, the map then holds for one rover position only), ``offset_db`` (added).
+Parameters (the config's ``channel`` section): ``path`` (one file, a list of files, or a glob pattern: a set of
+maps, each mission flying the one its seed selects, seed mod their number, or ``index``; default: the example
+set shipped beside this file, ``field_example*.npz``), ``quantity`` (``ecn0_db`` or ``power_dbm``; default:
+whichever the file has), ``noise_figure_db`` (only for ``power_dbm``: Ec/N0 = P - (-174 + 10 log10(chip_rate) +
+NF), the receiver's noise in the 125 kHz chip band; default 6 dB, a B210's at 3.2 GHz), ``relative`` (the axes
+are offsets from the rover, so that one map serves every rover draw; default: the file's own flag, else true;
+false: absolute ENU of ``AFAR_FIELD.frame``, the map then holds for one rover position only), ``offset_db``
+(added).
 
 File formats (pick what you have):
 
@@ -27,20 +29,24 @@ period of 7.7e-4 d^2 m: 1.9 m at 50 m out), and point samples alias that lobing 
 several dB which no receiver averaging over a second of flight sees. :func:`cell_mean_map` makes such a map
 from any channel model.
 
-The example map: the ``two-ray`` model's mean (free space, ground reflection, antenna pattern) at 40 m plus
-one frozen draw of its 5.2 dB / 28 m shadowing (seed 0), each node the linear-power mean over its 5 x 5 m
-cell, on a 5 m grid (``bench/make_field_example.py``).
+The example set: ten maps, each the ``two-ray`` model's mean (free space, ground reflection, antenna pattern)
+at 40 m plus one frozen draw of its 5.2 dB / 28 m shadowing (seeds 0..9; ``field_example.npz`` is draw 0),
+each node the linear-power mean over its 5 x 5 m cell, on a 5 m grid (``bench/make_field_example.py``). Its
+axes are relative, so one map puts the same shadowing around every rover; a set makes a campaign sample the
+shadowing as well as the rovers and paths.
 """
 from __future__ import annotations
 
 import csv
+import glob
 from pathlib import Path
 
 import numpy as np
 
 from . import ChannelModel
 
-EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")
+EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")   # draw 0 of the example set
+EXAMPLE_SET = str(Path(__file__).with_name("field_example*.npz"))  # it and draws 1..9: field_example_<k>.npz
 QUANTITIES = ("ecn0_db", "power_dbm")
 
 
@@ -166,25 +172,62 @@ def interpolate(m: dict, e, n, alt=0.0):
     return (1.0 - fz) * on(k) + fz * on(k + 1) if layered else on(k)
 
 
+def map_paths(path=None) -> list[str]:
+    """The files a ``path`` parameter names, in the order missions take them: one file; a list of files; or a
+    glob pattern (``*``, ``?`` or ``[``), sorted by name. None: the example set (:data:`EXAMPLE_SET`)."""
+    if path is None or path == "":
+        path = EXAMPLE_SET
+    if isinstance(path, (list, tuple)):
+        out = [str(x) for x in path]
+        if not out:
+            raise ValueError("field path: an empty list of maps")
+        return out
+    path = str(path)
+    if any(c in path for c in "*?["):
+        out = sorted(glob.glob(path))
+        if not out:
+            raise ValueError(f"field path {path!r}: no file matches")
+        return out
+    return [path]
+
+
 class FieldMap(ChannelModel):
+    """The ``field`` channel (module docstring). With several maps (a list, a glob, the example set) each flight
+    flies one: ``index`` if given, else the mission's seed modulo their number (an even share of the missions
+    per map, the map independent of the rover's draw). ``map_path`` and ``map_index`` say which."""
+
     name = "field"
-    DEFAULTS = {"path": None, "quantity": None, "noise_figure_db": 6.0, "relative": None, "offset_db": 0.0,
-                "exponent": 2.0}
+    DEFAULTS = {"path": None, "index": None, "quantity": None, "noise_figure_db": 6.0, "relative": None,
+                "offset_db": 0.0, "exponent": 2.0}
 
     def setup(self, rng):
         p = self.params
-        m = read_field(p["path"] or EXAMPLE_PATH)
+        paths = map_paths(p["path"])
+        if p["index"] is not None:
+            k = int(p["index"])
+            if not 0 <= k < len(paths):
+                raise ValueError(f"field index {k}: the path names {len(paths)} map(s)")
+        elif len(paths) == 1:
+            k = 0
+        elif isinstance(self.seed, (int, np.integer)):
+            k = int(self.seed) % len(paths)
+        else:    # a Generator for a seed: the map drawn from it (a single map draws nothing)
+            k = int(rng.integers(len(paths)))
+        self.map_index, self.map_path = k, paths[k]
+        m = read_field(self.map_path)
         q = p["quantity"] or m["quantity"]
         if q != m["quantity"]:
-            raise ValueError(f"{p['path'] or EXAMPLE_PATH}: has {m['quantity']}, not {q}")
+            raise ValueError(f"{self.map_path}: has {m['quantity']}, not {q}")
         v = m["values"]
         if q == "power_dbm":
             v = v - (-174.0 + 10 * np.log10(float(p["chip_rate"])) + float(p["noise_figure_db"]))
         self.map = dict(m, values=v + float(p["offset_db"]))
         rel = p["relative"] if p["relative"] is not None else m["relative"]
         self.relative = True if rel is None else bool(rel)
-        self.map_path = str(p["path"] or EXAMPLE_PATH)
         return {"exponent": float(p["exponent"])}
+
+    def describe(self) -> dict:
+        return dict(super().describe(), map_path=self.map_path, map_index=self.map_index)
 
     def ecn0_db(self, e, n, alt, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, t=None):
         e = np.asarray(e, float)
