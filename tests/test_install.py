@@ -45,11 +45,13 @@ def generated(installed, tmp_path_factory):
 def test_everything_lands_under_the_prefix(installed):
     pkg = installed.site / "afar_blocks"
     src = REPO / "python" / "afar_blocks"
-    for sub in ("", "core", "sim", "apps"):
-        want = {p.name for p in (src / sub).glob("*.py")}
-        got = {p.name for p in (pkg / sub).glob("*.py")}
-        assert want <= got, f"{sub or 'afar_blocks'}: not installed: {sorted(want - got)}"
+    for sub in ("", "core", "sim", "sim/channels", "apps"):
+        for pattern in ("*.py", "*.json", "*.npz"):   # the code and its data (the field example set, for one)
+            want = {p.name for p in (src / sub).glob(pattern)}
+            got = {p.name for p in (pkg / sub).glob(pattern)}
+            assert want <= got, f"{sub or 'afar_blocks'}: not installed: {sorted(want - got)}"
     assert (pkg / "sim" / "afar_channel.json").is_file()
+    assert len(list((pkg / "sim" / "channels").glob("field_example*.npz"))) == 10
     blocks = {p.name for p in installed.blocks.glob("afar_blocks_*.block.yml")}
     assert blocks == {p.name for p in (REPO / "grc").glob("*.block.yml")}
     assert {p.name for p in installed.examples.glob("*.grc")} == {p.name for p in FLOWGRAPHS}
