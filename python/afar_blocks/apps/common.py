@@ -41,7 +41,7 @@ class StopFlag:
         # signal handled in that moment (the handler runs in the main thread, inside wait()) waited for a lock
         # its own thread held, for ever. An app's loop of stop.wait(0.1) rarely hung on SIGTERM (it hung one
         # CI run's afar_vehicle_sim); a loop of stop.wait(0) hung in 27 stops of 40. The handler now only
-        # assigns and writes one byte to a pipe; the waiters (any thread) select on its read end, which stays
+        # assigns and writes one byte to a pipe; the waiters (any thread) poll its read end, which stays
         # readable once written.
         self._set = False
         self._r, self._w = os.pipe()
@@ -128,10 +128,9 @@ class StopFlag:
         """Block until the flag is raised or ``timeout`` seconds pass (None: no limit); returns the flag."""
         if self._set or (timeout is not None and timeout <= 0):
             return self._set
-        try:
-            select.select([self._r], [], [], timeout)  # retried across signals (PEP 475), woken by set()
-        except (OSError, ValueError):  # the pipe closed under us: sleep the time out instead
-            time.sleep(timeout or 0.0)
+        poller = select.poll()   # poll, not select: no limit on the descriptor's number in a busy process
+        poller.register(self._r, select.POLLIN)
+        poller.poll(None if timeout is None else 1000.0 * timeout)  # retried across signals (PEP 475)
         return self._set
 
     def __del__(self):
