@@ -2,7 +2,9 @@
 the marks come, runs are deterministic per seed, and faults do not stop a mission. Short marks (60 s / 150 s)
 keep this quick; the full campaign is `afar_bench closed-loop`."""
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from afar_blocks.core.field import AFAR_FIELD
@@ -88,3 +90,18 @@ def test_campaign_report_splits_the_rovers_inside_and_outside_the_drone_box():
     md = "\n".join(class_markdown({"marks_s": [600.0], "results": rows}))
     assert "| inside the drone box | 2 | 3.0 / 3.0 / 3.8 | 0 | 2.0 / 2.0 |" in md
     assert "| outside the drone box | 2 | 90.0 / 90.0 / 114.0 | 1 | 70.0 / 70.0 |" in md
+
+
+def test_a_campaign_on_a_set_of_field_maps_reports_each_map():
+    """Missions of a campaign on the ``field`` example set fly the map their seed selects (seed mod 10), say
+    which in their rows, and the report gives each map's errors apart (how much a figure owes to one map)."""
+    from afar_blocks.apps.bench import _closed_one, map_markdown
+    rows = [r for seed in (1000, 1001, 1011) for r in _closed_one(seed, "default", [30.0], {"model": "field"})]
+    assert [Path(r["channel_map"]).name for r in rows] == ["field_example.npz", "field_example_1.npz",
+                                                           "field_example_1.npz"]
+    md = "\n".join(map_markdown({"marks_s": [30.0], "strategies": ["default"], "results": rows}))
+    e = [r["error_m"] for r in rows]
+    assert f"| field_example.npz | 1 | {e[0]:.1f} / {e[0]:.1f} |" in md
+    assert f"| field_example_1.npz | 2 | {np.mean(e[1:]):.1f} / {np.median(e[1:]):.1f} |" in md
+    # one map, or another model: no such table
+    assert map_markdown({"marks_s": [30.0], "strategies": ["default"], "results": rows[1:]}) == []

@@ -209,7 +209,8 @@ def _closed_one(seed: int, strategy: str, marks, channel=None) -> list[dict]:
                      "expected_error_m": m.get("expected_error_m") if m else None, "crlb_m": crlb, "rover_lat": rover[0], "rover_lon": rover[1],
                      "rover_in_drone_box": res["rover_in_drone_box"], "samples": res["filter_counts"]["samples"],
                      "accepted": res["filter_counts"]["accepted"], "wall_s": res["wall_s"], "level": "readings",
-                     "channel": res["channel_model"], "cpu_s": time.process_time() - cpu0})
+                     "channel": res["channel_model"], "channel_map": res.get("channel_map"),
+                     "cpu_s": time.process_time() - cpu0})
     return rows
 
 
@@ -533,6 +534,7 @@ def closed_markdown(out) -> list[str]:
                         f"{out['missions']} missions (rover uniform in the rover box)", out.get("bound_default"))
     lines += tails_markdown(out["summary"], marks)
     lines += class_markdown(out)
+    lines += map_markdown(out)
     lines += [protocol_line(out["seeds"]), ""]
     t = out["targets"]
     lines.append("| target | value |")
@@ -625,6 +627,29 @@ def class_markdown(out) -> list[str]:
                                                    f"{v['over_100m']}"]
             cells.append("-" if b is None else f"{b['mean']:.1f} / {b['median']:.1f}")
         lines.append(f"| {name} | {len({r['mission'] for r in part})} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def map_markdown(out) -> list[str]:
+    """Each strategy's mean and median error by the map a ``field`` channel's missions flew, when they flew
+    several (a set of ray-traced scenes, or the example's shadowing draws): how much a campaign's figure owes
+    to one map. Nothing for one map or another model."""
+    marks = out["marks_s"]
+    rows = [r for r in out["results"] if r.get("channel_map") and r["error_m"] is not None]
+    maps = sorted({r["channel_map"] for r in rows})
+    if len(maps) < 2:
+        return []
+    strategies = [s for s in out["strategies"] if any(r["strategy"] == s for r in rows)]
+    lines = ["| map | missions | " + " | ".join(f"{s} mean / median @ {m:g} s" for s in strategies for m in marks)
+             + " |", "| --- | --- |" + " --- |" * (len(strategies) * len(marks))]
+    for mp in maps:
+        part = [r for r in rows if r["channel_map"] == mp]
+        cells = []
+        for s in strategies:
+            for m in marks:
+                e = [r["error_m"] for r in part if r["strategy"] == s and r["mark_s"] == m]
+                cells.append(f"{np.mean(e):.1f} / {np.median(e):.1f}" if e else "-")
+        lines.append(f"| {Path(mp).name} | {len({r['mission'] for r in part})} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 

@@ -164,6 +164,7 @@ def run_mission(strategy, *, rover, seed: int = 0, field: Field = AFAR_FIELD, mi
         "live": [e for e in estimates if e.get("mark") == "live"],
         "filter_counts": dict(filt.counts), "link": dict(link.counters), "mission": mission.summary(),
         "channel_model": channel_name(channel), "channel": channel.gaussian_equivalent(), "channel_draw": {k: float(v) for k, v in vars(channel.draw).items()},
+        "channel_map": getattr(channel, "map_path", None),   # a field channel: the map this flight flew
         "bound_model": bound_model(channel),
         "targets_sent": [list(t) for t in link.sent_targets],
         "sim_s": link.t, "wall_s": time.perf_counter() - wall0,
