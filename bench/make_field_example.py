@@ -31,11 +31,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 from afar_blocks.sim.channels import make_channel  # noqa: E402
-from afar_blocks.sim.channels.field import EXAMPLE_PATH, cell_mean_map  # noqa: E402
+from afar_blocks.sim.channels.field import EXAMPLE_SET, cell_mean_map  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 ap.add_argument("--seed", type=int, default=None, help="the one shadowing draw to write (default: the set)")
-ap.add_argument("--draws", type=int, default=10, help="size of the set written without --seed (default 10)")
 ap.add_argument("-o", "--out", default=None, help="where (default: the shipped files)")
 ap.add_argument("--sub", type=int, default=20, help="points per cell side for the cell mean (1: point samples)")
 ap.add_argument("--alt", default="40", help="the map's altitude (m), or several, comma-separated: one layer each")
@@ -45,16 +44,14 @@ alts = [float(a) for a in args.alt.split(",")]
 alt = alts if len(alts) > 1 else alts[0]          # several: a layer each; one: a one-layer map
 
 
-def example_path(k: int) -> Path:
-    return EXAMPLE_PATH if k == 0 else EXAMPLE_PATH.with_name(f"field_example_{k}.npz")
-
-
 if args.seed is not None:
-    jobs = [(args.seed, Path(args.out) if args.out else example_path(args.seed))]
+    if not args.out and not 0 <= args.seed < len(EXAMPLE_SET):
+        ap.error(f"--seed {args.seed} is not one of the shipped draws 0..{len(EXAMPLE_SET) - 1}: give -o")
+    jobs = [(args.seed, Path(args.out) if args.out else Path(EXAMPLE_SET[args.seed]))]
 else:
     if args.out:
         ap.error("-o writes one map: give --seed too")
-    jobs = [(k, example_path(k)) for k in range(args.draws)]
+    jobs = list(enumerate(map(Path, EXAMPLE_SET)))
 for seed, out in jobs:
     ch = make_channel("two-ray", (0.0, 0.0), seed=seed, params={"link_ref_db_std": 0.0})
     v = cell_mean_map(ch, ax, ax, alt, sub=args.sub)

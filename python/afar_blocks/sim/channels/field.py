@@ -3,12 +3,12 @@ drone's horizontal position, so that a ray tracer's map or a measured one can be
 
 Parameters (the config's ``channel`` section): ``path`` (one file, a list of files, or a glob pattern: a set of
 maps, each mission flying the one its seed selects, seed mod their number, or ``index``; default: the example
-set shipped beside this file, ``field_example*.npz``), ``quantity`` (``ecn0_db`` or ``power_dbm``; default:
-whichever the file has), ``noise_figure_db`` (only for ``power_dbm``: Ec/N0 = P - (-174 + 10 log10(chip_rate) +
-NF), the receiver's noise in the 125 kHz chip band; default 6 dB, a B210's at 3.2 GHz), ``relative`` (the axes
-are offsets from the rover, so that one map serves every rover draw; default: the file's own flag, else true;
-false: absolute ENU of ``AFAR_FIELD.frame``, the map then holds for one rover position only), ``offset_db``
-(added).
+set shipped beside this file, ``field_example.npz`` and ``field_example_1..9.npz``), ``quantity`` (``ecn0_db``
+or ``power_dbm``; default: whichever the file has), ``noise_figure_db`` (only for ``power_dbm``: Ec/N0 = P -
+(-174 + 10 log10(chip_rate) + NF), the receiver's noise in the 125 kHz chip band; default 6 dB, a B210's at 3.2
+GHz), ``relative`` (the axes are offsets from the rover, so that one map serves every rover draw; default: the
+file's own flag, else true; false: absolute ENU of ``AFAR_FIELD.frame``, the map then holds for one rover
+position only), ``offset_db`` (added).
 
 File formats (pick what you have):
 
@@ -45,8 +45,11 @@ import numpy as np
 
 from . import ChannelModel
 
-EXAMPLE_PATH = Path(__file__).with_name("field_example.npz")   # draw 0 of the example set
-EXAMPLE_SET = str(Path(__file__).with_name("field_example*.npz"))  # it and draws 1..9: field_example_<k>.npz
+EXAMPLE_DRAWS = 10
+# the example set, by name (not a glob: another file written beside them must not join it): draw 0, then 1..9
+EXAMPLE_SET = [str(Path(__file__).with_name("field_example.npz" if k == 0 else f"field_example_{k}.npz"))
+               for k in range(EXAMPLE_DRAWS)]
+EXAMPLE_PATH = Path(EXAMPLE_SET[0])
 QUANTITIES = ("ecn0_db", "power_dbm")
 
 
