@@ -101,11 +101,17 @@ def test_record_annotates_the_overflows(tmp_path, capsys):
     assert rec.meta["global"]["afar:lost_samples"] == sum(a["afar:lost_samples"] for a in ann)
     # each gap's annotation sits where its capture starts, and that capture's time says how much was lost
     caps = {c.sample_start: c for c in rec.captures}
+    # (every rx_time tag starts a capture; a tag that agrees with the sample count to the gap counter's 1.5
+    # samples is no gap: the stand-in, unlike UHD, which drops whole packets, can drop a single sample when
+    # its buffer is one short, as a loaded CI machine once made it do, 1 sample after the 0.4-s gap)
     t = rec.rx_times()
-    assert len(t) == 1 + len(ann)
-    for a in ann:
-        assert a["core:sample_start"] in caps
-    for (s0, sec0, f0), (s1, sec1, f1), a in zip(t, t[1:], ann):
-        assert round(((sec1 - sec0) + (f1 - f0)) * FS) - (s1 - s0) == a["afar:lost_samples"]
+    by_start = {a["core:sample_start"]: a for a in ann}
+    assert len(t) >= 1 + len(ann) and set(by_start) <= set(caps)
+    for (s0, sec0, f0), (s1, sec1, f1) in zip(t, t[1:]):
+        d = round(((sec1 - sec0) + (f1 - f0)) * FS) - (s1 - s0)
+        if s1 in by_start:
+            assert d == by_start[s1]["afar:lost_samples"]
+        else:
+            assert abs(d) <= 1.5, (s1, d)
     err = capsys.readouterr().err
     assert f"{len(ann)} overflows, {rec.meta['global']['afar:lost_samples']} samples lost" in err
