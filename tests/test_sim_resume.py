@@ -25,7 +25,9 @@ def _records(path):
 
 def test_sigkill_then_resume(tmp_path, repo, venv_python):
     cfg = tmp_path / "short.json"
-    cfg.write_text(json.dumps({"mission": {"marks_s": [40.0, 90.0], "end_action": "hold"}, "vehicle": BRISK}))
+    # ready at once: ArduCopter's 40-s boot is not the subject here (test_emulator_conformance)
+    cfg.write_text(json.dumps({"mission": {"marks_s": [40.0, 90.0], "end_action": "hold"},
+                               "vehicle": {**BRISK, "ready_delay_s": 0.0}}))
     out = tmp_path / "out"
     log = out / "mission.jsonl"
     app = [venv_python, str(repo / "apps" / "afar_sim")]
