@@ -52,8 +52,11 @@ from ..core.strategies import filter_preset_for, make_strategy
 from ..pmtutil import from_pmt, register_port_handlers
 
 SAMP_RATE = 2e6
-TWIN_CHUNK = 65536          # samples per twin work call (32.8 ms): full chunks are 2x faster than GNU Radio's
-#                             default buffer-sized ones; the clock's step stays well under the 100 ms telemetry
+TWIN_CHUNK = 131072         # samples per twin work call (65.5 ms): full chunks are 2x faster than GNU Radio's
+#                             default buffer-sized ones, and 131072 flew a 130-s mission 12 % faster than 65536
+#                             (41.2 against 46.8 s, five alternated pairs, each pair faster: the twin's synthesis,
+#                             which sets the pace, pays its per-call cost and GIL hand-overs half as often); the
+#                             clock's step stays under the 100 ms telemetry interval
 RT_CHUNK = 65536            # samples per twin call on the wall clock (32.8 ms): the twin's cost per chunk is
 #                             half fixed (the channel at the knots, the vehicle's state), so 65536 costs 12..17 %
 #                             of a core at 1x where 16384 costs 20..24 % (bench/bench_realtime.py)
