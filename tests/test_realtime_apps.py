@@ -107,6 +107,7 @@ def test_record_annotates_the_overflows(tmp_path, capsys):
     t = rec.rx_times()
     by_start = {a["core:sample_start"]: a for a in ann}
     assert len(t) >= 1 + len(ann) and set(by_start) <= set(caps)
+    assert set(by_start) <= {s1 for s1, _, _ in t[1:]}  # each annotation's time jump is checked below
     for (s0, sec0, f0), (s1, sec1, f1) in zip(t, t[1:]):
         d = round(((sec1 - sec0) + (f1 - f0)) * FS) - (s1 - s0)
         if s1 in by_start:
