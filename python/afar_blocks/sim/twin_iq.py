@@ -63,6 +63,25 @@ def _geom_rows(phase0: np.ndarray, step: np.ndarray, k: np.ndarray) -> np.ndarra
     return g[np.arange(a * b)[None, :] < k[:, None]]
 
 
+def truth_rows(truth, t) -> list:
+    """The true states a ``truth`` callable gives at times ``t``: per time a row (lat, lon, alt_m, heading_deg,
+    pitch_deg, roll_deg, ve_mps, vn_mps, vu_mps) or None where it has none. A truth with a ``many(t)`` method
+    (the twin's process asking its parent: :mod:`.twin_process`) answers for all times at once."""
+    many = getattr(truth, "many", None)
+    if many is not None:
+        return many(t)
+    rows = []
+    for ti in np.ravel(t):
+        s = truth(float(ti))
+        if s is None:
+            rows.append(None)
+            continue
+        g = (lambda k, s=s: float(s[k] if isinstance(s, dict) else getattr(s, k)))
+        rows.append((g("lat"), g("lon"), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
+                     g("ve_mps"), g("vn_mps"), -g("vd_mps")))
+    return rows
+
+
 class IqTwin:
     """Received samples of one simulated flight. ``rover_lat``, ``rover_lon``: the transmitter; ``seed``; the
     channel's ``params``/``overrides``/``link_db``/``power_offset_db``/``ppm`` (see AfarChannel); ``t0``:
@@ -173,15 +192,7 @@ class IqTwin:
         interpolated (extrapolated with its velocity for up to extrapolate_s past the last point, then held)."""
         t = np.asarray(t, float)
         if self.truth is not None:
-            rows = []
-            for ti in t:
-                s = self.truth(float(ti))
-                if s is None:
-                    rows.append(None)
-                    continue
-                g = (lambda k, s=s: (s[k] if isinstance(s, dict) else getattr(s, k)))
-                rows.append((g("lat"), g("lon"), g("alt_m"), g("heading_deg"), g("pitch_deg"), g("roll_deg"),
-                             g("ve_mps"), g("vn_mps"), -g("vd_mps")))
+            rows = truth_rows(self.truth, t)
             if any(r is not None for r in rows):
                 # times the truth does not cover yet (its physics a step behind the clock): hold the nearest
                 ok = [i for i, r in enumerate(rows) if r is not None]
