@@ -68,6 +68,12 @@ parameters:
     dtype: int
     default: '16384'
     hide: part
+-   id: process
+    label: Synthesize in a Child Process
+    dtype: bool
+    default: 'False'
+    options: ['True', 'False']
+    hide: part
 
 inputs:
 -   id: telemetry
@@ -90,7 +96,8 @@ templates:
     make: afar_blocks.twin_source(rover_lat=${rover_lat}, rover_lon=${rover_lon}, seed=${seed}, params=${params},
         clock=${clock}, t0=${t0}, max_speedup=${max_speedup}, sync_telemetry=${sync_telemetry},
         sync_timeout_s=${sync_timeout_s}, telemetry_lag_s=${telemetry_lag_s}, link_db=${link_db},
-        power_offset_db=${power_offset_db}, chunk=${chunk}, channel=${channel})
+        power_offset_db=${power_offset_db}, chunk=${chunk}, channel=${channel},
+        process=${process})
 
 documentation: |-
     The IQ-level digital twin: the AFAR pilot (2 Msps, 3.24 GHz) as the drone's B210 would receive it from a
@@ -110,6 +117,10 @@ documentation: |-
     clipping receiver), two-ray (direct and ground-reflected rays, antenna pattern, log-normal shadowing), field
     (a gridded map from a file, or a set of maps: one per flight, by its seed), or module:Class of your own (see
     sim/channels in the README).
+
+    Synthesize in a Child Process: the same samples, made in a process of its own (it ends with the
+    flowgraph's process), so that the synthesis does not share the GIL with the flowgraph's Python blocks: the
+    simulated mission runs faster (afar_sim --iq does so).
 
     Fault hooks (control port, PMT dicts): {fault: interference, start_s, duration_s, inr_db} adds white
     interference inr_db above the noise; {fault: gap, t_s, n_samples} drops samples (the clock moves on).

@@ -259,16 +259,17 @@ def test_reading_twin_matches_the_sounder_on_the_iq_twin(case):
         assert abs(sa - sb) <= 4 / np.sqrt(2 * min(ne, a.size)) * max(sa, sb) + 0.05, (key, sa, sb)
 
 
-def test_twin_source_clock_sync_and_tags():
+@pytest.mark.parametrize("process", [False, True], ids=["in-process", "twin-process"])
+def test_twin_source_clock_sync_and_tags(process):
     """The twin is the master of time: the clock moves by exactly the samples emitted (gaps included), a
     vehicle on the same clock keeps telemetry within a chunk of the twin's time, rx_time tags mark the start
-    and the first sample after a gap."""
+    and the first sample after a gap; the same with the synthesis in a child process (``process``)."""
     from gnuradio import blocks, gr
     import afar_blocks
     from afar_blocks.pmtutil import to_pmt
     clock = SimClock(0.0, wall_timeout=5.0)
     src = afar_blocks.twin_source(*ROVER, seed=2, clock=clock, sync_telemetry=True, sync_timeout_s=3.0,
-                                  overrides=QUIET, gaps=[(0.5, 20000)])
+                                  overrides=QUIET, gaps=[(0.5, 20000)], process=process)
     n_out = 2_000_000
     hd = blocks.head(gr.sizeof_gr_complex, n_out)
     snk = blocks.vector_sink_c()
@@ -302,6 +303,7 @@ def test_twin_source_clock_sync_and_tags():
     assert tags[0] == (0, 0.0)
     assert len(tags) == 2 and tags[1][0] == 1_000_000 and abs(tags[1][1] - (1_000_000 + 20000) / 2e6) < 1e-9
     assert src.twin.last_telemetry_t >= clock.now() - 0.25 - 16384 / 2e6 - 0.1
+    src.close()
 
 
 def test_fault_hooks_interference_and_gap():

@@ -20,6 +20,7 @@ from gnuradio import gr
 from .core.clock import SimClock
 from .pmtutil import from_pmt
 from .sim.twin_iq import IqTwin
+from .sim.twin_process import RemoteIqTwin
 
 
 class twin_source(gr.sync_block):
@@ -36,17 +37,22 @@ class twin_source(gr.sync_block):
     ``interference`` [(start_s, duration_s, inr_db)], ``gaps`` [(t_s, n_samples)]; ``chunk`` (max samples per
     work call, for the clock's granularity); ``channel`` (the channel model, ``sim/channels``: '' or 'afar' for
     the calibrated one, 'free-space-clipping', 'two-ray', 'field', 'module:Class', or a dict ``{model: ...,
-    parameters}``; ``overrides`` are then its parameters)."""
+    parameters}``; ``overrides`` are then its parameters); ``process`` (synthesize in a child process,
+    :mod:`afar_blocks.sim.twin_process`: the same samples, without sharing this process's GIL; ``close()``
+    ends it)."""
 
     def __init__(self, rover_lat=35.7281, rover_lon=-78.6973, seed=0, params="", overrides=None, clock=None,
                  t0=0.0, max_speedup=0.0, sync_telemetry=True, sync_timeout_s=2.0, telemetry_lag_s=0.25,
                  truth=None, start_lat=None, start_lon=None, start_alt_m=0.0, link_db=None, power_offset_db=None,
-                 ppm=None, interference=(), gaps=(), chunk=16384, channel=None):
+                 ppm=None, interference=(), gaps=(), chunk=16384, channel=None, process=False):
         gr.sync_block.__init__(self, name="afar_twin_source", in_sig=None, out_sig=[np.complex64])
-        self.twin = IqTwin(rover_lat, rover_lon, seed=seed, params=params or None, overrides=overrides,
-                           t0=t0, start_lat=start_lat, start_lon=start_lon, start_alt_m=start_alt_m,
-                           link_db=link_db, power_offset_db=power_offset_db, ppm=ppm, truth=truth,
-                           channel=channel or None)
+        kind = RemoteIqTwin if process else IqTwin
+        self.remote = bool(process)
+        self.error = None
+        self.twin = kind(rover_lat, rover_lon, seed=seed, params=params or None, overrides=overrides,
+                         t0=t0, start_lat=start_lat, start_lon=start_lon, start_alt_m=start_alt_m,
+                         link_db=link_db, power_offset_db=power_offset_db, ppm=ppm, truth=truth,
+                         channel=channel or None)
         for burst in interference or ():
             self.twin.add_interference(*burst)
         for g in gaps or ():
@@ -129,6 +135,11 @@ class twin_source(gr.sync_block):
             self._cv.notify_all()
         return True
 
+    def close(self):
+        """End the twin's child process (``process``; idempotent; nothing to do in-process)."""
+        if self.remote:
+            self.twin.close()
+
     def _wait_for_telemetry(self):
         if not self.sync_telemetry or self._free_run:
             return
@@ -165,8 +176,16 @@ class twin_source(gr.sync_block):
             return -1
         self._throttle()
         start_index = self.nitems_written(0)
-        x, tags = self.twin.generate(n)
-        out[:n] = x
+        if self.remote:
+            try:
+                _, tags = self.twin.generate(n, out)
+            except RuntimeError as exc:  # the child failed or went: the stream ends, the error is kept
+                self.error = str(exc)
+                self.logger.error(self.error)
+                return -1
+        else:
+            x, tags = self.twin.generate(n)
+            out[:n] = x
         for offset, t in tags:
             secs = int(np.floor(t))
             frac = float(t - secs)
