@@ -242,14 +242,17 @@ class IqMission(gr.top_block):
     MAVLink connection instead of the emulator; ``faults``: fault dicts; ``speedup``: cap on the speed
     (x real time, 0 = none); ``resume``: the :func:`~afar_blocks.core.mission_record.resume_point` of a log whose
     records ``resume_records`` the mission continues from; ``events``: queue for the app; ``sounder_process``:
-    the sounder in a child process (default) or in this one."""
+    the sounder in a child process (default) or in this one; ``twin_process``: the simulated-clock twin's synthesis
+    in a child process too (default; :mod:`afar_blocks.sim.twin_process`: the same samples, without this
+    process's GIL)."""
 
     def __init__(self, *, rover, seed: int = 1, preset: str = "default", config: dict | None = None, recorder=None,
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),
                  speedup: float = 0.0, resume: dict | None = None, resume_records=None,
                  events: queue.Queue | None = None, field=AFAR_FIELD, chunk: int = TWIN_CHUNK,
                  connect_timeout_s: float = 30.0, sounder_process: bool = True, realtime: bool = False,
-                 buffer_s: float = 1.0, target_system: int = 0, vehicle_safety: str | None = None):
+                 buffer_s: float = 1.0, target_system: int = 0, vehicle_safety: str | None = None,
+                 twin_process: bool = True):
         gr.top_block.__init__(self, "afar_sim_iq")
         from ..sim.vehicle import VehicleSim
         cfg = dict(config or {})
@@ -262,6 +265,8 @@ class IqMission(gr.top_block):
         # the autopilot's own fence and failsafe: required of an external one, used by the emulator if it can
         self.vehicle_safety = vehicle_safety or ("require" if self.external else "try")
         self.sounder_process = bool(sounder_process)
+        self.twin_process = bool(twin_process)
+        self.twin = None
         self.realtime = bool(realtime)
         self.buffer_s = float(buffer_s)
         self.sounder = None
@@ -299,6 +304,8 @@ class IqMission(gr.top_block):
                 self.vehicle.stop()
             if self.sounder_process and self.sounder is not None:
                 self.sounder.close()
+            if getattr(self, "twin", None) is not None and hasattr(self.twin, "close"):
+                self.twin.close()
             raise
         self._fault_thread = None
         self._stop_faults = threading.Event()
@@ -315,7 +322,7 @@ class IqMission(gr.top_block):
         else:
             self.twin = twin_source(self.rover[0], self.rover[1], seed=int(seed), clock=twin_clock, truth=truth,
                                     max_speedup=float(speedup), chunk=int(chunk), sync_telemetry=True,
-                                    channel=cfg.get("channel"))
+                                    channel=cfg.get("channel"), process=self.twin_process)
             # Full chunks: GNU Radio would otherwise call work with whatever buffer space is free (a few
             # thousand samples), which halves the twin's speed.
             lvl = self.twin.logger.get_string_level()
@@ -371,8 +378,11 @@ class IqMission(gr.top_block):
         comes on the mission's WallClock and drops what the sounder does not take, as a B210 does."""
         from .. import realtime_source
         from ..sim.twin_iq import IqTwin
-        self.twin = IqTwin(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now(),
-                           channel=channel or None)
+        from ..sim.twin_process import RemoteIqTwin
+        # in a child process (twin_process): a starved producer thread made the samples late at high loads
+        kind = RemoteIqTwin if self.twin_process else IqTwin
+        self.twin = kind(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now(),
+                         channel=channel or None)
         self.latencies = []   # (t of the reading, latency s)
         self.overflow_log = []
 
@@ -415,7 +425,8 @@ class IqMission(gr.top_block):
                                   "delivered", "ring_capacity", "ring_max_fill", "max_lag_s")}
         out["buffer_s"] = self.buffer_s
         w = st["producer_wall_s"]
-        out["twin_cpu_fraction"] = st["producer_cpu_s"] / w if w > 0 else None
+        # the producer thread's CPU, and the twin's child process's (twin_process) where the synthesis is
+        out["twin_cpu_fraction"] = (st["producer_cpu_s"] + getattr(self.twin, "cpu_s", 0.0)) / w if w > 0 else None
         out["readings_timed"] = int(lat.size)
         if lat.size:
             out.update(latency_p50_s=float(np.percentile(lat, 50)), latency_p99_s=float(np.percentile(lat, 99)),
@@ -522,6 +533,8 @@ class IqMission(gr.top_block):
             self._fault_thread.join(2.0)
         if self.sounder_process:
             self.sounder.close()
+        if hasattr(self.twin, "close"):
+            self.twin.close()
 
     def _sleep_until(self, t) -> bool:
         clk = self.mission_clock

@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "made as their time comes and dropped when the sounder does not take them (a B210's "
                         "overflow); the summary gives overflows, lost samples and the readings' latency")
     p.add_argument("--one-process", action="store_true",
-                   help="keep the sounder in this process (by default it runs in a child process, on the other core)")
+                   help="keep the sounder and the twin in this process (by default each runs in a child process, off this one's GIL)")
     p.add_argument("-q", "--quiet", action="store_true", help="only the marks and the summary")
     return p
 
@@ -381,6 +381,11 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
     from .iq_mission import IqMission
     from .plots import plot_map
     threadpoolctl.threadpool_limits(1)  # BLAS threads only spin against the flowgraph's own threads here
+    if not args.one_process:
+        # The twin and the sounder work in child processes and wait on this one's replies (the twin's true
+        # states, the samples handed on): a thread woken by one waits for the GIL up to the switch interval
+        # (5 ms), several times per 65-ms chunk. 1 ms: the same missions 8 % faster (README, Performance).
+        sys.setswitchinterval(0.001)
     zmq = None if str(args.zmq).lower() in ("none", "", "off") else args.zmq
     events = queue.Queue()
     if resume is not None:
@@ -398,7 +403,8 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
                          faults=[f for f in s["faults"] if resume is None or resume.get("t_mission") is None
                                  or f["t"] > resume["t_mission"]],
                          speedup=args.speedup, resume=resume, resume_records=records, events=events,
-                         sounder_process=not args.one_process, realtime=args.realtime)
+                         sounder_process=not args.one_process, twin_process=not args.one_process,
+                         realtime=args.realtime)
     try:
         tb = make(zmq)
     except ValueError as exc:
