@@ -244,7 +244,7 @@ class IqMission(gr.top_block):
     records ``resume_records`` the mission continues from; ``events``: queue for the app; ``sounder_process``:
     the sounder in a child process (default) or in this one; ``twin_process``: the simulated-clock twin's synthesis
     in a child process too (default; :mod:`afar_blocks.sim.twin_process`: the same samples, without this
-    process's GIL)."""
+    process's GIL; on the wall clock, ``realtime``, the twin stays in this process's producer thread)."""
 
     def __init__(self, *, rover, seed: int = 1, preset: str = "default", config: dict | None = None, recorder=None,
                  zmq: str | None = None, allow_remote: bool = False, autopilot: str | None = None, faults=(),
@@ -378,11 +378,11 @@ class IqMission(gr.top_block):
         comes on the mission's WallClock and drops what the sounder does not take, as a B210 does."""
         from .. import realtime_source
         from ..sim.twin_iq import IqTwin
-        from ..sim.twin_process import RemoteIqTwin
-        # in a child process (twin_process): a starved producer thread made the samples late at high loads
-        kind = RemoteIqTwin if self.twin_process else IqTwin
-        self.twin = kind(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now(),
-                         channel=channel or None)
+        # In this process, not in a child (twin_process): on the wall clock a chunk handed between two
+        # processes needs both scheduled in turn, and under CPU contention that made more samples late, not
+        # fewer (bench/bench_realtime.py --minutes 3 --scenario far --busy 6: 20.1 M against 2.0 M; README).
+        self.twin = IqTwin(self.rover[0], self.rover[1], seed=int(seed), truth=truth, t0=self.clock.now(),
+                           channel=channel or None)
         self.latencies = []   # (t of the reading, latency s)
         self.overflow_log = []
 
@@ -425,8 +425,7 @@ class IqMission(gr.top_block):
                                   "delivered", "ring_capacity", "ring_max_fill", "max_lag_s")}
         out["buffer_s"] = self.buffer_s
         w = st["producer_wall_s"]
-        # the producer thread's CPU, and the twin's child process's (twin_process) where the synthesis is
-        out["twin_cpu_fraction"] = (st["producer_cpu_s"] + getattr(self.twin, "cpu_s", 0.0)) / w if w > 0 else None
+        out["twin_cpu_fraction"] = st["producer_cpu_s"] / w if w > 0 else None
         out["readings_timed"] = int(lat.size)
         if lat.size:
             out.update(latency_p50_s=float(np.percentile(lat, 50)), latency_p99_s=float(np.percentile(lat, 99)),
