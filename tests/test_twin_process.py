@@ -170,3 +170,47 @@ def test_the_twin_process_dies_with_its_parent(venv_python):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_afar_sim_ends_with_a_clear_error_when_the_twin_dies(venv_python, tmp_path):
+    """afar_sim --iq with its twin's process SIGKILLed mid-mission: no more samples means no more simulated
+    time, so without a check the app would wait forever; it ends within seconds, says why, exit status 1,
+    and its log's end record gives the reason."""
+    import json
+    import subprocess
+    from pathlib import Path
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    p = subprocess.Popen([venv_python, str(repo / "apps" / "afar_sim"), "--iq", "--seed", "2", "--zmq", "none",
+                          "-o", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        child, deadline = None, time.monotonic() + 60.0
+        while child is None and time.monotonic() < deadline:   # the app's child running the twin
+            for pid in os.listdir("/proc"):
+                if pid.isdigit():
+                    try:
+                        with open(f"/proc/{pid}/cmdline", "rb") as f:
+                            cmd = f.read().split(b"\0")
+                        with open(f"/proc/{pid}/stat") as f:
+                            ppid = int(f.read().split(") ", 1)[1].split()[1])
+                    except OSError:
+                        continue
+                    if ppid == p.pid and b"afar_blocks.sim.twin_process" in cmd:
+                        child = int(pid)
+            time.sleep(0.2)
+        assert child is not None, "no twin process under afar_sim"
+        while not (out / "mission.jsonl").exists() or (out / "mission.jsonl").stat().st_size < 2000:
+            assert time.monotonic() < deadline and p.poll() is None, "the mission did not get going"
+            time.sleep(0.2)
+        os.kill(child, signal.SIGKILL)
+        t_kill = time.monotonic()
+        text, _ = p.communicate(timeout=60)
+        assert time.monotonic() - t_kill < 30.0
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1, text[-2000:]
+    assert "the twin stopped: the twin's process is gone" in text, text[-2000:]
+    end = [json.loads(x) for x in (out / "mission.jsonl").read_text().splitlines() if '"kind": "end"' in x
+           or '"kind":"end"' in x]
+    assert end and end[-1]["reason"] == "twin failed"

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 
@@ -268,6 +269,12 @@ class IqMission(gr.top_block):
         self.twin_process = bool(twin_process)
         self.twin = None
         self.realtime = bool(realtime)
+        if self.twin_process and not self.realtime:
+            # The twin works in a child process and waits on this one's replies (its true states, the samples
+            # handed on): a thread woken by one waits for the GIL up to the switch interval (5 ms), several
+            # times per 65-ms chunk. 1 ms: a 130-s mission 8 % faster (README, "Time, measured"). The whole
+            # process's setting, so only for the simulated clock: the wall clock's producer was measured at 5 ms.
+            sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         self.buffer_s = float(buffer_s)
         self.sounder = None
         self.source = None

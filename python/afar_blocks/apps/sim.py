@@ -381,11 +381,6 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
     from .iq_mission import IqMission
     from .plots import plot_map
     threadpoolctl.threadpool_limits(1)  # BLAS threads only spin against the flowgraph's own threads here
-    if not args.one_process:
-        # The twin and the sounder work in child processes and wait on this one's replies (the twin's true
-        # states, the samples handed on): a thread woken by one waits for the GIL up to the switch interval
-        # (5 ms), several times per 65-ms chunk. 1 ms: the same missions 8 % faster (README, Performance).
-        sys.setswitchinterval(0.001)
     zmq = None if str(args.zmq).lower() in ("none", "", "off") else args.zmq
     events = queue.Queue()
     if resume is not None:
@@ -434,6 +429,11 @@ def _run_iq(args, s, rec, pr, resume, records, stop) -> int:
         while True:
             if stop.wait(0.25):
                 end_reason = "signal"
+                break
+            twin_error = getattr(tb.twin, "error", None)   # its process failed or was killed: no more samples,
+            if twin_error:                                # so no more simulated time either; end, and say why
+                end_reason = "twin failed"
+                pr.line(f"{PROG}: the twin stopped: {twin_error}", always=True)
                 break
             if tb.chain.publisher is not None and tb.now() >= next_truth:  # the truth, for monitors
                 next_truth = tb.now() + TRUTH_EVERY_S
