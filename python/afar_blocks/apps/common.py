@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import os
 import select
 import signal
@@ -140,6 +141,17 @@ class StopFlag:
                     os.close(fd)
                 except OSError:
                     pass
+
+
+def die_with_parent(signum) -> None:
+    """For a child's ``preexec_fn`` (after fork, before exec): ``signum`` when the parent goes, however it goes
+    (Linux prctl PR_SET_PDEATHSIG; nothing where there is none), and the stop signals ignored from the start
+    (:func:`ignore_stop_signals`, kept through exec): the parent ends its children itself."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signum)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    ignore_stop_signals()
 
 
 def ignore_stop_signals() -> None:

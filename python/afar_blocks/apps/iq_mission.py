@@ -311,7 +311,7 @@ class IqMission(gr.top_block):
                 self.vehicle.stop()
             if self.sounder_process and self.sounder is not None:
                 self.sounder.close()
-            if getattr(self, "twin", None) is not None and hasattr(self.twin, "close"):
+            if hasattr(self.twin, "close"):   # None until built; an in-process IqTwin has nothing to end
                 self.twin.close()
             raise
         self._fault_thread = None

@@ -15,7 +15,6 @@ parent is killed with SIGKILL.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import shutil
 import signal
@@ -28,7 +27,7 @@ import pmt
 from gnuradio import blocks, gr, zeromq
 
 from ..pmtutil import from_pmt, to_pmt
-from .common import ignore_stop_signals
+from .common import die_with_parent
 
 STATS_KEY = "afar_sounder_stats"
 HWM = 8  # messages (of one work call's samples each) queued between the twin and the sounder
@@ -41,12 +40,7 @@ def _die_with_parent():
     it (a KeyboardInterrupt traceback), and the parent then failed ("the sounder process did not start")
     instead of stopping cleanly. The parent ends the child itself; main() checks that the parent (--parent)
     is still there, should its death signal have come during that window."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    ignore_stop_signals()
+    die_with_parent(signal.SIGTERM)
 
 
 class _Relay(gr.basic_block):

@@ -63,6 +63,24 @@ def _geom_rows(phase0: np.ndarray, step: np.ndarray, k: np.ndarray) -> np.ndarra
     return g[np.arange(a * b)[None, :] < k[:, None]]
 
 
+def telemetry_position(d: dict) -> tuple[float, float, float, float]:
+    """(t, lat, lon, alt_m) of a ``telemetry`` dict, or ValueError if any is not finite."""
+    vals = (float(d["t"]), float(d["lat"]), float(d["lon"]), float(d["alt_m"]))
+    if not all(map(math.isfinite, vals)):
+        raise ValueError("telemetry with a non-finite t/lat/lon/alt_m")
+    return vals
+
+
+def check_burst(duration_s) -> None:
+    if not duration_s > 0:
+        raise ValueError("interference duration must be positive")
+
+
+def check_gap(n_samples) -> None:
+    if int(n_samples) <= 0:
+        raise ValueError("a gap drops at least one sample")
+
+
 def truth_rows(truth, t) -> list:
     """The true states a ``truth`` callable gives at times ``t``: per time a row (lat, lon, alt_m, heading_deg,
     pitch_deg, roll_deg, ve_mps, vn_mps, vu_mps) or None where it has none. A truth with a ``many(t)`` method
@@ -155,10 +173,7 @@ class IqTwin:
     def add_telemetry(self, d: dict) -> None:
         """A ``telemetry`` dict (t, lat, lon, alt_m, heading_deg, vn/ve/vd_mps; optional pitch_deg, roll_deg).
         Out-of-order or repeated times are ignored."""
-        t = float(d["t"])
-        lat, lon, alt = float(d["lat"]), float(d["lon"]), float(d["alt_m"])
-        if not all(map(math.isfinite, (t, lat, lon, alt))):
-            raise ValueError("telemetry with a non-finite t/lat/lon/alt_m")
+        t, lat, lon, alt = telemetry_position(d)
         if self._tele and t <= self._tele[-1][0]:
             return
         e, n = self.frame.to_en(lat, lon)
@@ -176,14 +191,12 @@ class IqTwin:
 
     def add_interference(self, start_s: float, duration_s: float, inr_db: float) -> None:
         """White interference ``inr_db`` above the thermal noise during [start_s, start_s + duration_s)."""
-        if not duration_s > 0:
-            raise ValueError("interference duration must be positive")
+        check_burst(duration_s)
         self.bursts.append((float(start_s), float(start_s) + float(duration_s), float(inr_db)))
 
     def add_gap(self, t_s: float, n_samples: int) -> None:
         """Drop ``n_samples`` samples starting at mission time ``t_s`` (a stream gap, as an overflow)."""
-        if int(n_samples) <= 0:
-            raise ValueError("a gap drops at least one sample")
+        check_gap(n_samples)
         bisect.insort(self.gaps, (float(t_s), int(n_samples)))
 
     # --- the drone's state

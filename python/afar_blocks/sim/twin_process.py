@@ -27,9 +27,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import ctypes
+import functools
 import json
-import math
 import os
 import signal
 import socket
@@ -41,6 +40,9 @@ import time
 import traceback
 
 import numpy as np
+
+from ..apps.common import die_with_parent
+from .twin_iq import IqTwin, check_burst, check_gap, telemetry_position, truth_rows
 
 _LEN = struct.Struct("!I")
 INIT_KEYS = ("seed", "params", "overrides", "t0", "start_lat", "start_lon", "start_alt_m", "link_db",
@@ -72,17 +74,11 @@ def _recv(sock) -> dict:
     return json.loads(b)
 
 
-def _die_with_parent():
-    """In the child before exec: killed when the parent goes (Linux prctl: SIGKILL, which nothing can
-    ignore), and SIGINT, SIGTERM and SIGHUP ignored for good: the parent ends the child itself, and a signal to
-    the whole process group (a Ctrl-C, a SIGTERM to the group) must not take the twin from under a mission
-    that is stopping cleanly. Without prctl the child still ends at the socket's end of file."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, signal.SIG_IGN)
+# In the child before exec: killed when the parent goes (SIGKILL, which nothing can ignore: the twin sets no
+# handler of its own), and SIGINT, SIGTERM and SIGHUP ignored for good: the parent ends the child itself, and a
+# signal to the whole process group (a Ctrl-C, a SIGTERM to the group) must not take the twin from under a
+# mission that is stopping cleanly. Without prctl the child still ends at the socket's end of file.
+_die_with_parent = functools.partial(die_with_parent, signal.SIGKILL)
 
 
 class RemoteIqTwin:
@@ -147,7 +143,6 @@ class RemoteIqTwin:
     def channel(self):
         """The flight's channel, as the child's (built here the same way, on first use)."""
         if self._local is None:
-            from .twin_iq import IqTwin
             self._local = IqTwin(*self.rover, **self._kw)
         return self._local.channel
 
@@ -167,13 +162,10 @@ class RemoteIqTwin:
         self._post({"op": "set_time", "t": self.t0})
 
     def add_telemetry(self, d: dict) -> None:
-        t = float(d["t"])
-        vals = (t, float(d["lat"]), float(d["lon"]), float(d["alt_m"]))
-        if not all(map(math.isfinite, vals)):
-            raise ValueError("telemetry with a non-finite t/lat/lon/alt_m")
+        t, lat, lon, alt = telemetry_position(d)   # refused here, where the caller can hear it
         if self._last_tele is not None and t <= self._last_tele:
             return
-        msg = {"t": t, "lat": vals[1], "lon": vals[2], "alt_m": vals[3]}
+        msg = {"t": t, "lat": lat, "lon": lon, "alt_m": alt}
         for k in ("heading_deg", "pitch_deg", "roll_deg", "ve_mps", "vn_mps", "vd_mps"):
             if d.get(k) is not None:
                 msg[k] = float(d[k])       # as given (JSON carries a NaN too): the child's IqTwin decides
@@ -181,13 +173,11 @@ class RemoteIqTwin:
         self._last_tele = t
 
     def add_interference(self, start_s: float, duration_s: float, inr_db: float) -> None:
-        if not duration_s > 0:
-            raise ValueError("interference duration must be positive")
+        check_burst(duration_s)
         self._post({"op": "interference", "a": [float(start_s), float(duration_s), float(inr_db)]})
 
     def add_gap(self, t_s: float, n_samples: int) -> None:
-        if int(n_samples) <= 0:
-            raise ValueError("a gap drops at least one sample")
+        check_gap(n_samples)
         self._post({"op": "gap", "a": [float(t_s), int(n_samples)]})
 
     def skip(self, n: int) -> None:
@@ -200,7 +190,6 @@ class RemoteIqTwin:
 
     def generate(self, n: int, out=None):
         """The next ``n`` samples (into ``out``, a complex64 array of at least n, if given) and their tags."""
-        from .twin_iq import truth_rows
         n = int(n)
         buf = np.empty(n, np.complex64) if out is None else out[:n]
         self._post({"op": "gen", "n": n})
@@ -267,7 +256,6 @@ class _AskParent:
 
 
 def _serve(sock) -> None:
-    from .twin_iq import IqTwin
     m = _recv(sock)
     if m.get("op") != "init":
         raise RuntimeError(f"expected init, got {m.get('op')!r}")
