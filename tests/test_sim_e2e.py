@@ -21,9 +21,11 @@ PHASES = ["preflight", "guided", "arm", "takeoff", "search", "return", "done"]
 BRISK = {"speed_up": 5.0, "speed_dn": 3.0, "land_speed": 1.0, "rtl_loit_time": 1.0}
 
 
-def write_config(path, **mission):
+def write_config(path, channel=None, **mission):
     # ready at once: these tests are about the flight, not ArduCopter's 40-s boot (test_emulator_conformance)
     cfg = {"mission": {"marks_s": [40.0, 90.0], **mission}, "vehicle": {**BRISK, "ready_delay_s": 0.0}}
+    if channel is not None:
+        cfg["channel"] = channel
     path.write_text(json.dumps(cfg))
     return path
 
@@ -135,8 +137,29 @@ def test_the_zmq_publisher_carried_the_mission(flown):
         assert topics.get(t, 0) >= least, topics
 
 
+# The receiver's own random interference spells (20 % of the time at 20 +- 10 dB over the noise in the calibrated
+# twin) are switched off in the fault test: a spell of 30 dB would read as the injected burst, and one at 10 dB
+# around it would move whatever it is compared with. Every other part of the channel is the calibrated one.
+NO_SPELLS = {"model": "afar", "receiver": {"interference": {"duty": 0.0}}}
+
+
+def predicted_burst_readings(lat, lon, seed, inr_db, n=4000):
+    """power_db and quality_db the sounder reads when in-band interference ``inr_db`` over the thermal noise
+    masks the pilot, for this mission's receiver (its noise, clipper and per-flight power offset, drawn from the
+    seed as the mission's twin draws them): the reading twin's model of pn_sounder (sim/twin_readings), which
+    tests/test_twin checks against the IQ-level sounder. ``inr_db`` None: the thermal noise alone."""
+    from afar_blocks.sim.twin_iq import IqTwin
+    from afar_blocks.sim.twin_readings import sounder_readings
+    ch = IqTwin(lat, lon, seed=seed, channel=NO_SPELLS).channel
+    rx = ch.params["receiver"]
+    r = sounder_readings(np.full(n, -60.0), rx["noise_dbfs"], np.random.default_rng(0), inr_db=inr_db,
+                         power_offset_db=ch.draw.power_offset_db, rx_gain_db=rx.get("rx_gain_db", 0.0),
+                         clip=rx["clip"])
+    return float(np.median(r["power_db"])), float(np.median(r["quality_db"]))
+
+
 def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
-    cfg = write_config(tmp_path / "short.json", end_action="hold")
+    cfg = write_config(tmp_path / "short.json", channel=NO_SPELLS, end_action="hold")
     out = tmp_path / "out"
     # the link is lost for 4 s: long enough for the bridge to say so (3 s without a heartbeat), shorter than
     # ArduPilot's own GCS failsafe (FS_GCS_TIMEOUT 5 s, set by the bridge), which would rightly send it home
@@ -158,20 +181,23 @@ def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
     # link down for 5 s: the bridge lost the heartbeat, the twin stopped waiting for telemetry, all came back
     assert st["bridge"].get("link_losses", 0) >= 1 and st["twin_sync_timeouts"] >= 1, st
     assert "MAVLink link DOWN" in r.stdout and "fault: the MAVLink link is back" in r.stdout
-    # interference 30 dB over the noise for 6 s: the sounder's quality is noise-like inside the burst (as in
-    # test_twin's fault test: ~44 dB). Around it, either the pilot was heard (quality higher by > 8 dB) or,
-    # where the path had taken the drone out of the pilot's range (quality noise-like there too), the burst's
-    # power shows in the reading's power (power_db, finite in every reading): 30 dB over a noise-dominated
-    # band, so > 20 dB above the level around it (measured +27..29 dB on such a path; a pilot strong enough
-    # to mask that rise would be heard: the first case). Without the burst both fail.
+    # interference 30 dB over the thermal noise for 6 s: inside the burst the sounder reads what the model of
+    # the receiver predicts for it (the burst drives the clipper; the pilot, weak on this stretch of seed 11's
+    # path, is masked): power within 3 dB of the prediction (the model against the IQ-level sounder, as in
+    # test_twin) and a noise-like quality (within 4 dB). Measured over 5 runs: +11.8..12.4 dB against +10.75
+    # predicted, quality 44.3..44.7 against 42.6. Without the burst the same stretch reads -10.9 and -16.1 dB
+    # (the weak pilot over the thermal floor, -18.5 predicted and read where the pilot is gone): > 20 dB off.
+    # (The test compared with the windows around the burst before; the pilot's coming and going there decided it
+    # by tenths of a dB, and it failed in about 1 run of 4.)
     rd = read_readings_csv(out / "readings.csv")
     t0 = s["t0"]
-    q, pw = rd["quality_db"], rd["power_db"]
     inb = (rd["t"] > t0 + 33.2) & (rd["t"] < t0 + 38.8)
-    near = ((rd["t"] > t0 + 26.5) & (rd["t"] < t0 + 32.5)) | ((rd["t"] > t0 + 49) & (rd["t"] < t0 + 55))
-    q_in, q_near = np.nanmedian(q[inb]), np.nanmedian(q[near])
-    rise = np.nanmedian(pw[inb]) - np.nanmedian(pw[near])
-    assert q_in < 55 and (q_in < q_near - 8 or rise > 20), (q_in, q_near, rise)
+    assert inb.sum() > 0.9 * 5.6 * 30.53, inb.sum()  # the readings go on through the burst
+    p_in, q_in = np.nanmedian(rd["power_db"][inb]), np.nanmedian(rd["quality_db"][inb])
+    p_burst, q_burst = predicted_burst_readings(s["truth"]["lat"], s["truth"]["lon"], 11, 30.0)
+    p_floor, _ = predicted_burst_readings(s["truth"]["lat"], s["truth"]["lon"], 11, None)
+    assert p_burst - p_floor > 25  # the check below can tell the burst from the noise floor
+    assert abs(p_in - p_burst) < 3.0 and abs(q_in - q_burst) < 4.0, (p_in, p_burst, q_in, q_burst)
 
 
 if __name__ == "__main__":
