@@ -143,19 +143,22 @@ def test_the_zmq_publisher_carried_the_mission(flown):
 NO_SPELLS = {"model": "afar", "receiver": {"interference": {"duty": 0.0}}}
 
 
-def predicted_burst_readings(lat, lon, seed, inr_db, n=4000):
-    """power_db and quality_db the sounder reads when in-band interference ``inr_db`` over the thermal noise
-    masks the pilot, for this mission's receiver (its noise, clipper and per-flight power offset, drawn from the
-    seed as the mission's twin draws them): the reading twin's model of pn_sounder (sim/twin_readings), which
-    tests/test_twin checks against the IQ-level sounder. ``inr_db`` None: the thermal noise alone."""
+def predicted_burst_readings(lat, lon, seed, inr_db, duration_s=100.0):
+    """Medians of power_db and quality_db that the reading twin (sim/twin_readings, whose model of pn_sounder
+    tests/test_twin checks against the IQ-level sounder) gives for this mission's receiver, its channel drawn
+    from the seed as the mission's twin draws it, with the pilot out of range (the drone 100 km away) and the
+    fault hook's in-band interference ``inr_db`` over the thermal noise: (burst, thermal noise alone)."""
     from afar_blocks.sim.twin_iq import IqTwin
-    from afar_blocks.sim.twin_readings import sounder_readings
+    from afar_blocks.sim.twin_readings import ReadingTwin
     ch = IqTwin(lat, lon, seed=seed, channel=NO_SPELLS).channel
-    rx = ch.params["receiver"]
-    r = sounder_readings(np.full(n, -60.0), rx["noise_dbfs"], np.random.default_rng(0), inr_db=inr_db,
-                         power_offset_db=ch.draw.power_offset_db, rx_gain_db=rx.get("rx_gain_db", 0.0),
-                         clip=rx["clip"])
-    return float(np.median(r["power_db"])), float(np.median(r["quality_db"]))
+    out = []
+    for burst in (True, False):
+        tw = ReadingTwin(ch)
+        if burst:
+            tw.add_interference(0.0, duration_s, inr_db)
+        r = tw.readings(tw.times(0.0, duration_s), ch.rover[0] + 1e5, ch.rover[1], 40.0)
+        out.append((float(np.median(r["power_db"])), float(np.median(r["quality_db"]))))
+    return out
 
 
 def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
@@ -184,8 +187,8 @@ def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
     # interference 30 dB over the thermal noise for 6 s: inside the burst the sounder reads what the model of
     # the receiver predicts for it (the burst drives the clipper; the pilot, weak on this stretch of seed 11's
     # path, is masked): power within 3 dB of the prediction (the model against the IQ-level sounder, as in
-    # test_twin) and a noise-like quality (within 4 dB). Measured over 5 runs: +11.8..12.4 dB against +10.75
-    # predicted, quality 44.3..44.7 against 42.6. Without the burst the same stretch reads -10.9 and -16.1 dB
+    # test_twin) and a noise-like quality (within 4 dB). Measured over 7 runs: +11.8..12.4 dB against +10.8
+    # predicted, quality 44.3..44.9 against 42.6. Without the burst the same stretch reads -10.9 and -16.1 dB
     # (the weak pilot over the thermal floor, -18.5 predicted and read where the pilot is gone): > 20 dB off.
     # (The test compared with the windows around the burst before; the pilot's coming and going there decided it
     # by tenths of a dB, and it failed in about 1 run of 4.)
@@ -194,8 +197,7 @@ def test_faults_do_not_stop_the_mission(tmp_path, repo, venv_python):
     inb = (rd["t"] > t0 + 33.2) & (rd["t"] < t0 + 38.8)
     assert inb.sum() > 0.9 * 5.6 * 30.53, inb.sum()  # the readings go on through the burst
     p_in, q_in = np.nanmedian(rd["power_db"][inb]), np.nanmedian(rd["quality_db"][inb])
-    p_burst, q_burst = predicted_burst_readings(s["truth"]["lat"], s["truth"]["lon"], 11, 30.0)
-    p_floor, _ = predicted_burst_readings(s["truth"]["lat"], s["truth"]["lon"], 11, None)
+    (p_burst, q_burst), (p_floor, _) = predicted_burst_readings(s["truth"]["lat"], s["truth"]["lon"], 11, 30.0)
     assert p_burst - p_floor > 25  # the check below can tell the burst from the noise floor
     assert abs(p_in - p_burst) < 3.0 and abs(q_in - q_burst) < 4.0, (p_in, p_burst, q_in, q_burst)
 
