@@ -10,9 +10,10 @@ of the four testbed flights:
 2. the shadowing's structure: one exponential component, then two (short + long range), by maximum likelihood.
 3. ``--select``: the default preset's (sig_s, corr_m, sig_e) chosen by localization error, leave-one-flight-out
    (the pattern fitted without the held-out flight, the hyperparameters chosen on the other three, the
-   held-out flight's error at marks 120..600 s reported). Slow (minutes).
+   held-out flight's error at 180 and 600 s reported), by each rule of ``PROTOCOLS``: how the rule alone moves
+   the held-out figure with three training flights. Slow (~9 min with ``--jobs 2``).
 
-    .venv/bin/python bench/calibrate_radio_map.py [--select] [-o out/bench/radio_map_calibration.json]
+    .venv/bin/python bench/calibrate_radio_map.py [--select [--jobs 2]] [-o out/bench/radio_map_calibration.json]
 """
 from __future__ import annotations
 
@@ -149,30 +150,68 @@ def kernel_fit(data, names, pattern_db, two=False):
     return dict(nll=float(res.fun), std_db=float(v[0]), corr_m=float(v[1]), white_db=float(v[2]))
 
 
-def select(recs, names, lofo_patterns, marks=tuple(range(120, 601, 60))):
-    grid = list(itertools.product((3.0, 4.0, 5.0), (40.0, 60.0, 90.0), (2.0, 3.0, 4.0)))
-    table = {}
-    for held in names:
-        pat = {"knots_deg": list(KNOTS), "gain_db": lofo_patterns[held]}
-        for g in grid:
-            ov = {"default": dict(pattern=pat, sig_s_db=g[0], corr_m=g[1], sig_e_db=g[2])}
-            for nm in names:
-                res = replay_record(recs[nm], ("default",), marks, map_overrides=ov)
-                table[(held, g, nm)] = float(np.mean([r["error_m"] for r in res]))
+GRID = list(itertools.product((3.0, 4.0, 5.0), (40.0, 60.0, 90.0), (2.0, 3.0, 4.0)))
+SELECT_MARKS = tuple(range(120, 601, 60))
+# How the held-out flight's values are chosen from the other three flights' errors (each a score per grid point,
+# from the training flights' mean errors over the marks; the lowest wins). "mean" is the protocol the README's
+# headline uses, fixed before any was compared; the others show how much the choice of rule alone moves the
+# held-out figure with three training flights (they were compared after "mean"'s result was known).
+PROTOCOLS = {
+    "mean": ("the mean of the training flights' mean errors over marks 120..600 s", "mean", SELECT_MARKS),
+    "marks": ("the same at the two scored marks only (180 and 600 s)", "mean", (180, 600)),
+    "minimax": ("the worst training flight's mean error over 120..600 s", "max", SELECT_MARKS),
+    "logmean": ("the mean of the log of each training flight's mean error over 120..600 s", "log", SELECT_MARKS),
+}
+
+
+def _select_errors(held, pattern_db, name, marks):
+    """The error (m) of ``name``'s record at each mark, for every grid point, with ``held``'s LOFO pattern."""
+    import threadpoolctl
+    rec = flightlog.read_flight(testbed_dir() / f"{name}.csv")
+    pat = {"knots_deg": list(KNOTS), "gain_db": list(pattern_db)}
     out = {}
-    for held in names:
-        train = [n for n in names if n != held]
-        scores = sorted((np.mean([table[(held, g, n)] for n in train]), g) for g in grid)
-        best = scores[0][1]
-        out[held] = {"chosen": list(best), "train_mean_m": float(scores[0][0]),
-                     "held_out_mean_m": table[(held, best, held)]}
-    return out
+    with threadpoolctl.threadpool_limits(1):
+        for g in GRID:
+            ov = {"default": dict(pattern=pat, sig_s_db=g[0], corr_m=g[1], sig_e_db=g[2])}
+            res = replay_record(rec, ("default",), marks, map_overrides=ov)
+            out[g] = {int(r["mark_s"]): float(r["error_m"]) for r in res}
+    return held, name, out
+
+
+def select(recs, names, lofo_patterns, marks=SELECT_MARKS, jobs=1):
+    """Leave-one-flight-out choice of (sig_s, corr_m, sig_e) on the 27-point grid, by each rule of PROTOCOLS:
+    {protocol: {held: {chosen, train_score, held_out_mean_m, held_out_m: {mark: error}}}, plus the mean over the
+    held-out flights at 180 / 600 s}. Every (held-out flight, grid point, flight) replay is run once (``jobs``
+    processes) and shared by the rules."""
+    from joblib import Parallel, delayed
+    marks = tuple(sorted(set(int(m) for m in marks) | {180, 600}))
+    runs = Parallel(n_jobs=jobs)(delayed(_select_errors)(h, lofo_patterns[h], n, marks) for h in names for n in names)
+    table = {(h, g, n): errs for h, n, out in runs for g, errs in out.items()}
+    res = {}
+    for proto, (_, agg, pmarks) in PROTOCOLS.items():
+        per = {}
+        for held in names:
+            train = [n for n in names if n != held]
+
+            def score(g):
+                m = [float(np.mean([table[(held, g, n)][k] for k in pmarks])) for n in train]
+                return {"mean": np.mean(m), "max": np.max(m), "log": np.mean(np.log(m))}[agg]
+            best = min(GRID, key=score)
+            e = table[(held, best, held)]
+            per[held] = {"chosen": list(best), "train_score": float(score(best)),
+                         "held_out_mean_m": float(np.mean([e[k] for k in SELECT_MARKS])),
+                         "held_out_m": {str(k): e[k] for k in (180, 600)}}
+        per["mean_180_m"] = float(np.mean([per[h]["held_out_m"]["180"] for h in names]))
+        per["mean_600_m"] = float(np.mean([per[h]["held_out_m"]["600"] for h in names]))
+        res[proto] = per
+    return res
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--out", default=str(repo_dir() / "out" / "bench" / "radio_map_calibration.json"))
     ap.add_argument("--select", action="store_true", help="also choose (sig_s, corr_m, sig_e) by LOFO error (slow)")
+    ap.add_argument("--jobs", type=int, default=1, help="processes for --select's replays")
     args = ap.parse_args(argv)
     t0 = time.time()
     recs = {p.stem: flightlog.read_flight(p) for p in flightlog.list_flights(testbed_dir())}
@@ -195,10 +234,14 @@ def main(argv=None):
     print("shadowing, one component:", {k: round(v, 2) for k, v in out["shadowing_one"].items()})
     print("shadowing, two components:", {k: round(v, 2) for k, v in out["shadowing_two"].items()})
     if args.select:
-        out["select"] = select(recs, names, out["lofo_pattern_db"])
-        for k, v in out["select"].items():
-            print("LOFO", k[9:16], v)
-        print("LOFO mean held-out error (marks 120..600 s): %.1f m" % np.mean([v["held_out_mean_m"] for v in out["select"].values()]))
+        out["select"] = select(recs, names, out["lofo_pattern_db"], jobs=args.jobs)
+        for proto, per in out["select"].items():
+            print("LOFO, values chosen by %s (%s):" % (proto, PROTOCOLS[proto][0]))
+            for nm in names:
+                v = per[nm]
+                print("   %s  %s  held out %.1f / %.1f m at 180 / 600 s" % (
+                    nm[9:16], tuple(v["chosen"]), v["held_out_m"]["180"], v["held_out_m"]["600"]))
+            print("   mean over the held-out flights: %.1f / %.1f m" % (per["mean_180_m"], per["mean_600_m"]))
     out["seconds"] = time.time() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1))
