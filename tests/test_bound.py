@@ -28,6 +28,25 @@ def test_bound_scales_with_noise_and_samples():
     assert bound.position_crlb(e[:3], n[:3], h[:3], 0, 0, sigma_s_db=1, exponent=2, corr_m=1) == float("inf")
 
 
+def test_a_circle_round_the_transmitter_still_fixes_the_position():
+    """Every sample at one distance: P0 and the exponent cannot be told apart (the information matrix is
+    singular), but the position can. Then not knowing the exponent costs nothing, so the bound equals the one
+    with the exponent known; off the centre, where the exponent matters, it costs something. The same circle
+    moved by the rounding of a lat/lon round trip (~1e-7 m) must give the same bound."""
+    e, n, h = _circle(40, 60.0, 40.0)
+    e, n = e + 150.0, n + 130.0            # where the field's frame puts it (the old inverse failed here)
+    kw = dict(exponent=2.5, sigma_s_db=5.0, corr_m=30.0, sigma_w_db=1.0, counts=np.full(40, 30.0))
+    b = bound.position_crlb(e, n, h, 150.0, 130.0, **kw)
+    bk = bound.position_crlb(e, n, h, 150.0, 130.0, known_exponent=True, **kw)
+    assert np.isfinite(b) and abs(b - bk) < 1e-6 * bk
+    rng = np.random.default_rng(3)
+    bj = bound.position_crlb(e + rng.normal(0, 2e-7, 40), n + rng.normal(0, 2e-7, 40), h, 150.0, 130.0, **kw)
+    assert abs(bj - b) < 1e-6 * b
+    off = bound.position_crlb(e, n, h, 170.0, 130.0, **kw)
+    off_k = bound.position_crlb(e, n, h, 170.0, 130.0, known_exponent=True, **kw)
+    assert np.isfinite(off) and off > 1.05 * off_k
+
+
 def test_ml_estimator_reaches_the_bound():
     """Small noise: the ML estimate of (x, y, P0, n) is efficient, so its RMS error over many draws matches the
     bound; 400 draws give the RMS to about +-3.5 % (1/sqrt(2*400)), so +-15 % covers it with margin."""

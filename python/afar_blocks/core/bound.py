@@ -54,6 +54,14 @@ def shadowing_covariance(e, n, sigma_s_db: float, corr_m: float, sigma_w_db: flo
     return cov
 
 
+# the nuisance columns' (unit-norm, whitened) singular value under which P0 and the exponent count as one
+# direction: 1e-6 is a spread of distances of a few parts in a million over the path, far below anything a
+# path can resolve and far above rounding (a lat/lon round trip of a circle round the transmitter: 2e-10)
+_NUISANCE_TOL = 1e-6
+# the position information's determinant, relative to its scale squared, under which a direction is undetermined
+_DET_TOL = 1e-12
+
+
 def position_crlb(e, n, h, tx_e, tx_n, *, exponent: float, sigma_s_db: float, corr_m: float,
                   sigma_w_db: float = 0.0, counts=None, tx_h: float = 1.5, pattern=None,
                   known_exponent: bool = False) -> float:
@@ -61,7 +69,14 @@ def position_crlb(e, n, h, tx_e, tx_n, *, exponent: float, sigma_s_db: float, co
 
     ``pattern`` is the antenna's gain in dB as a function of elevation (radians), or None. With
     ``known_exponent`` the exponent is not estimated (a looser model gives a larger bound). Returns inf when
-    the samples cannot determine the position (fewer than 4, or a singular information matrix)."""
+    the samples cannot determine the position (fewer than 4, or no information on a horizontal direction).
+
+    The position's bound is the inverse of the Schur complement of the nuisance parameters (P0 and the exponent)
+    in the Fisher information: the position columns of the whitened Jacobian with their projection on the
+    nuisance columns' span removed. Where the nuisance parameters cannot be told apart (every sample at one
+    distance: a circle round the transmitter) that span has a lower rank, the full information matrix is
+    singular, and the position is still determined; the span's rank is taken from its singular values
+    (``_NUISANCE_TOL``), so rounding cannot turn one such path into another."""
     e = np.asarray(e, float)
     n = np.asarray(n, float)
     h = np.broadcast_to(np.asarray(h, float), e.shape)
@@ -74,7 +89,14 @@ def position_crlb(e, n, h, tx_e, tx_n, *, exponent: float, sigma_s_db: float, co
     try:
         chol = np.linalg.cholesky(cov)
         w = np.linalg.solve(chol, jac)  # C^-1/2 D
-        info = w.T @ w
+        wp, wz = w[:, :2], w[:, 2:]
+        u, sv, _ = np.linalg.svd(wz / np.maximum(np.linalg.norm(wz, axis=0), 1e-300), full_matrices=False)
+        u = u[:, sv > _NUISANCE_TOL * max(float(sv.max(initial=0.0)), 1e-300)]
+        r = wp - u @ (u.T @ wp)       # the position columns, the nuisance span projected out
+        info = r.T @ r
+        scale = float(np.trace(wp.T @ wp))
+        if not (np.isfinite(info).all() and np.linalg.det(info) > _DET_TOL * scale * scale):
+            return float("inf")
         inv = np.linalg.inv(info)
     except np.linalg.LinAlgError:
         return float("inf")
