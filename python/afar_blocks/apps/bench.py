@@ -4,6 +4,9 @@
     afar_bench closed-loop --missions 100 -o RESULTS.json [--md RESULTS.md] [--cdf CDF.png] [--jobs 2]
                [--strategies default,paper,lawnmower] [--iq-subset K] [--channel NAME|module:Class]
                [--channel-params JSON] [--backend loky|dask --scheduler ADDRESS]
+    afar_bench calibration plan --rover LAT,LON -o PLAN.waypoints [--alts 40,100] [--half-m 120]
+    afar_bench calibration fit FLIGHT.csv [--truth LAT,LON] -o RESULTS.json
+    afar_bench calibration twin [--seed S] [--rover LAT,LON] -o RESULTS.json
 
 ``offline``: every flight record in DIR (the CSV format of ../shared/data/afar-testbed, truth and takeoff from
 the ``*-flights.json`` / ``*-flight.json`` beside them) replayed through four estimators: ``max`` (the strongest
@@ -20,7 +23,12 @@ them on another channel model (``sim/channels``). ``--iq-subset K`` re-flies the
 first K missions of the default strategy on the IQ-level twin (pn_sounder in a real flowgraph) to show the
 reading-level results hold.
 
-Both write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables, once the whole
+``calibration``: the two-altitude calibration flight over a transmitter at a known position (core/calibration.py):
+``plan`` writes its waypoints as a QGC WPL 110 mission file, ``fit`` fits a flown record (the pattern above the
+shared flights' altitudes, and whether the shadowing is the same at both altitudes), ``twin`` flies the plan on
+the reading-level twin and fits that.
+
+offline and closed-loop write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables, once the whole
 run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
 (exit 0): the worker processes ended, no result file written (nothing half-written either).
 """
@@ -697,6 +705,72 @@ def _write_json(path, obj):
     os.replace(tmp, p)
 
 
+def _latlon_arg(text: str, what: str) -> tuple[float, float]:
+    try:
+        lat, lon = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ValueError(f"{what} must be LAT,LON in degrees, got {text!r}") from None
+    if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
+        raise ValueError(f"{what} must be LAT,LON in degrees, got {text!r}")
+    return lat, lon
+
+
+def run_calibration(args) -> int:
+    """The two-altitude calibration flight (core/calibration.py): ``plan`` writes its waypoints, ``fit``
+    analyses a flown record over a known transmitter, ``twin`` flies the plan on the reading-level twin and
+    analyses that."""
+    from ..core import calibration as C
+    try:
+        alts = tuple(float(a) for a in args.alts.split(","))
+    except ValueError:
+        raise ValueError(f"--alts must be two altitudes in metres, e.g. 40,100; got {args.alts!r}") from None
+    if args.action in ("plan", "twin"):
+        if args.action == "twin" and args.rover is None:
+            from ..sim.runner import draw_rover
+            rover = tuple(float(v) for v in draw_rover(args.seed))
+        elif args.rover is None:
+            raise ValueError("calibration plan needs --rover LAT,LON (where the transmitter is placed)")
+        else:
+            rover = _latlon_arg(args.rover, "--rover")
+        wps = C.two_altitude_plan(*rover, alts_m=alts, half_m=args.half_m)
+        if args.action == "plan":
+            C.write_qgc_wpl(args.out, wps, AFAR_FIELD.launch)
+            if not args.quiet:
+                print(f"afar_bench: {len(wps)} waypoints at {alts[0]:g} / {alts[1]:g} m over {rover[0]:.6f}, "
+                      f"{rover[1]:.6f} -> {args.out} (QGC WPL 110)")
+            return 0
+        import threadpoolctl
+
+        from ..core.strategies import WaypointStrategy
+        from ..sim.runner import run_mission
+        with threadpoolctl.threadpool_limits(1):
+            res = run_mission(WaypointStrategy(wps, name="calibration"), rover=rover, seed=args.seed,
+                              mission_cfg={"marks_s": [600.0], "live_every_s": 1e9, "map_every_s": 1e9})
+        samples, truth, source = res["samples"], rover, f"twin seed {args.seed}"
+    else:
+        from ..core import flightlog
+        from ..core.offline import filter_record
+        if args.record is None:
+            raise ValueError("calibration fit needs the flight record (CSV)")
+        try:
+            rec = flightlog.read_flight(args.record, truth=_latlon_arg(args.truth, "--truth") if args.truth else None)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{args.record}: {exc}") from None
+        if rec.truth is None:
+            raise ValueError(f"{args.record}: no transmitter position (give --truth LAT,LON)")
+        samples, _ = filter_record(rec, "default")
+        truth, source = tuple(rec.truth), str(args.record)
+    try:
+        out = C.analyse_two_altitude(samples, truth)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    out["source"], out["truth"] = source, list(truth)
+    _write_json(args.out, out)
+    if not args.quiet:
+        print("\n".join(C.describe(out)))
+    return 0
+
+
 def main(argv=None) -> int:
     from ..core.paths import testbed_dir
     from .common import EXIT_STATUS, StopFlag, children_ignore_stop_signals, stopped_line
@@ -729,12 +803,24 @@ def main(argv=None) -> int:
                    help="dask scheduler address for --backend dask (e.g. tcp://HEAD:8786; default: a local cluster)")
     c.add_argument("--iq-subset", type=int, default=0, help="re-fly this many missions on the IQ-level twin")
     c.add_argument("-q", "--quiet", action="store_true")
+    k = sub.add_parser("calibration", help="the two-altitude calibration flight: plan it, fit a flown record, "
+                                           "or fly it on the twin")
+    k.add_argument("action", choices=("plan", "fit", "twin"))
+    k.add_argument("record", nargs="?", default=None, help="fit: the flight record (CSV, the testbed's format)")
+    k.add_argument("--rover", default=None, metavar="LAT,LON", help="plan / twin: where the transmitter is")
+    k.add_argument("--truth", default=None, metavar="LAT,LON",
+                   help="fit: the transmitter's position (default: from the JSON beside the record)")
+    k.add_argument("--alts", default="40,100", help="the two altitudes (m), within the field's limits")
+    k.add_argument("--half-m", type=float, default=120.0, help="each line of the cross, either side of the rover")
+    k.add_argument("--seed", type=int, default=1, help="twin: the channel's seed (and the rover's without --rover)")
+    k.add_argument("-o", "--out", required=True, help="plan: the .waypoints file; fit / twin: the RESULTS.json")
+    k.add_argument("-q", "--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.cmd == "closed-loop" and args.missions < 1:
         ap.error("--missions must be at least 1")
     if args.cmd == "offline" and args.dir is None:
         args.dir = testbed_dir()
-    work = run_offline if args.cmd == "offline" else run_closed_loop
+    work = {"offline": run_offline, "closed-loop": run_closed_loop, "calibration": run_calibration}[args.cmd]
     box = {}
 
     def _work():

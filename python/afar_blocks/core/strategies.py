@@ -221,6 +221,30 @@ class LawnmowerStrategy(Strategy):
         return out
 
 
+class WaypointStrategy(LawnmowerStrategy):
+    """A fixed list of (lat, lon, alt_m) waypoints flown in order and again from the start until the mission
+    ends (a calibration flight: core/calibration.py), with the lawnmower's estimate. Every waypoint must be one
+    the autopilot may be sent (``Field.safe_target``)."""
+
+    def __init__(self, waypoints, field: Field = AFAR_FIELD, name: str = "waypoints"):
+        super().__init__({"strategy": {"name": name}}, field)
+        self.waypoints = [tuple(float(v) for v in w) for w in waypoints]
+        if not self.waypoints:
+            raise ValueError("a waypoint strategy needs at least one waypoint")
+        bad = [w for w in self.waypoints if len(w) != 3 or not field.safe_target(*w)]
+        if bad:
+            raise ValueError(f"waypoints outside the drone box or the altitude limits: {bad[:3]}")
+        self._i = 0
+
+    def start(self, mission) -> None:
+        self._i = 0
+
+    def next_leg(self, drone: dict, t_mission: float) -> Leg | None:
+        lat, lon, alt = self.waypoints[self._i % len(self.waypoints)]
+        self._i += 1
+        return Leg(lat, lon, alt, math.nan, 0.0, self.name)
+
+
 def make_strategy(preset: str = "default", config: dict | None = None, field: Field = AFAR_FIELD,
                   background: bool = False) -> Strategy:
     if preset not in PRESETS:
