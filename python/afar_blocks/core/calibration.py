@@ -38,9 +38,15 @@ def two_altitude_plan(rover_lat: float, rover_lon: float, field: Field = AFAR_FI
     at ``alts_m[0]``, then ``alts_m[1]``, then (``revisit``) ``alts_m[0]`` again. A transmitter outside the
     drone box is crossed at the nearest point inside it. Every waypoint is one the autopilot may be sent
     (``Field.safe_target``); a plan that cannot be is refused with ValueError."""
-    vals = [rover_lat, rover_lon, half_m, *alts_m]
-    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals):
-        raise ValueError(f"calibration plan: rover, altitudes and half_m must be finite numbers, got {vals!r}")
+    try:
+        vals = [float(v) for v in (rover_lat, rover_lon, half_m, *alts_m)]
+    except (TypeError, ValueError):
+        vals = None
+    if vals is None or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"calibration plan: rover, altitudes and half_m must be finite numbers, got "
+                         f"{(rover_lat, rover_lon, half_m, alts_m)!r}")
+    rover_lat, rover_lon, half_m = vals[:3]
+    alts_m = tuple(vals[3:])
     if len(alts_m) != 2 or half_m <= 0:
         raise ValueError("calibration plan: two altitudes and a positive half_m are required")
     for a in alts_m:
