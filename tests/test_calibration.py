@@ -157,3 +157,28 @@ def test_the_plan_flown_on_the_twin_measures_its_null(tmp_path):
     q = _bench("calibration", "plan", "--rover", "35.7282,-78.6979", "--alts", "40,130", "-o",
                str(tmp_path / "x.waypoints"), cwd=tmp_path)
     assert q.returncode == 2 and "outside the limits" in q.stderr
+
+
+def test_fit_reads_an_apps_samples_file_as_the_real_drone_writes_it(tmp_path):
+    """On the drone the pilot flies the plan in AUTO while `afar_rx_usrp --dry-run` records: its samples.csv
+    (written by the apps' own CsvLog) goes to `calibration fit` with the transmitter's position; the result is
+    the in-memory analysis of the same samples. A row torn by a crash is dropped; no position, exit 2."""
+    from afar_blocks.core.mission_record import SAMPLE_COLUMNS, CsvLog
+    samples, _ = _synthetic_flight(True)
+    log = CsvLog(tmp_path / "samples.csv", SAMPLE_COLUMNS)
+    for s in samples:
+        log.write(dict(s, t_mission=s["t_end"], n=30, reason="ok"))
+    log.close()
+    with open(tmp_path / "samples.csv", "a") as fh:
+        fh.write("601.0,600.0,601.0,35.72")            # torn mid-row
+    truth = F.to_latlon(150.0, 150.0)
+    out = tmp_path / "fit.json"
+    p = _bench("calibration", "fit", str(tmp_path / "samples.csv"), "--truth", ",".join(map(str, truth)),
+               "-o", str(out), cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(out.read_text())
+    ref = C.analyse_two_altitude(samples, truth)
+    assert r["samples"] == ref["samples"] and r["exponent"] == pytest.approx(ref["exponent"], rel=1e-9)
+    assert r["coherence"]["across"]["rho"] == pytest.approx(ref["coherence"]["across"]["rho"], rel=1e-9)
+    q = _bench("calibration", "fit", str(tmp_path / "samples.csv"), "-o", str(out), cwd=tmp_path)
+    assert q.returncode == 2 and "--truth" in q.stderr

@@ -5,7 +5,7 @@
                [--strategies default,paper,lawnmower] [--iq-subset K] [--channel NAME|module:Class]
                [--channel-params JSON] [--backend loky|dask --scheduler ADDRESS]
     afar_bench calibration plan --rover LAT,LON -o PLAN.waypoints [--alts 40,100] [--half-m 120]
-    afar_bench calibration fit FLIGHT.csv [--truth LAT,LON] -o RESULTS.json
+    afar_bench calibration fit FLIGHT.csv|samples.csv [--truth LAT,LON] -o RESULTS.json
     afar_bench calibration twin [--seed S] [--rover LAT,LON] -o RESULTS.json
 
 ``offline``: every flight record in DIR (the CSV format of ../shared/data/afar-testbed, truth and takeoff from
@@ -24,7 +24,7 @@ first K missions of the default strategy on the IQ-level twin (pn_sounder in a r
 reading-level results hold.
 
 ``calibration``: the two-altitude calibration flight over a transmitter at a known position (core/calibration.py):
-``plan`` writes its waypoints as a QGC WPL 110 mission file, ``fit`` fits a flown record (the pattern above the
+``plan`` writes its waypoints as a QGC WPL 110 mission file, ``fit`` fits a flown record or an app's samples.csv (the pattern above the
 shared flights' altitudes, and whether the shadowing is the same at both altitudes), ``twin`` flies the plan on
 the reading-level twin and fits that.
 
@@ -749,17 +749,29 @@ def run_calibration(args) -> int:
         samples, truth, source = res["samples"], rover, f"twin seed {args.seed}"
     else:
         from ..core import flightlog
+        from ..core.mission_record import read_samples_csv
         from ..core.offline import filter_record
         if args.record is None:
-            raise ValueError("calibration fit needs the flight record (CSV)")
+            raise ValueError("calibration fit needs the flight record (CSV) or an app's samples.csv")
+        given = _latlon_arg(args.truth, "--truth") if args.truth else None
         try:
-            rec = flightlog.read_flight(args.record, truth=_latlon_arg(args.truth, "--truth") if args.truth else None)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{args.record}: {exc}") from None
-        if rec.truth is None:
-            raise ValueError(f"{args.record}: no transmitter position (give --truth LAT,LON)")
-        samples, _ = filter_record(rec, "default")
-        truth, source = tuple(rec.truth), str(args.record)
+            with open(args.record, encoding="utf-8") as fh:
+                header = fh.readline()
+        except OSError as exc:
+            raise ValueError(f"{args.record}: {exc.strerror or exc}") from None
+        if {"kind", "accepted", "t_end"} <= {h.strip() for h in header.strip().split(",")}:
+            # an app's samples.csv (afar_rx_usrp --dry-run while the pilot flies the plan, afar_sim): the filter
+            # already ran; the transmitter's position is the operator's to give
+            if given is None:
+                raise ValueError(f"{args.record}: a samples file holds no transmitter position: give --truth LAT,LON")
+            samples, truth = read_samples_csv(args.record), given
+        else:
+            rec = flightlog.read_flight(args.record, truth=given)
+            if rec.truth is None:
+                raise ValueError(f"{args.record}: no transmitter position (give --truth LAT,LON)")
+            samples, _ = filter_record(rec, "default")
+            truth = tuple(rec.truth)
+        source = str(args.record)
     try:
         out = C.analyse_two_altitude(samples, truth)
     except ValueError as exc:

@@ -164,6 +164,49 @@ class CsvLog:
                 self._f.close()
 
 
+SAMPLE_TEXT = ("reason", "kind")
+
+
+def read_samples_csv(path) -> list[dict]:
+    """The samples of a ``samples.csv`` (what :class:`CsvLog` writes with :data:`SAMPLE_COLUMNS`: afar_sim's,
+    afar_rx_usrp's): dicts with floats, ``accepted`` a bool, ``reason`` and ``kind`` text. A row torn by a crash
+    (the last, with too few fields) is dropped; any other malformed row is an error naming its line."""
+    import csv
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such samples file")
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise ValueError(f"{path}: empty file")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in ("t_end", "lat", "lon", "alt_m", "power_db", "accepted", "kind") if c not in header]
+    if missing:
+        raise ValueError(f"{path}: not a samples file: lacks column(s) {', '.join(missing)}")
+    body = rows[1:]
+    if body and len(body[-1]) < len(header):
+        body = body[:-1]                        # torn by a crash mid-row
+    out = []
+    for i, r in enumerate(body):
+        if not r:
+            continue
+        if len(r) != len(header):
+            raise ValueError(f"{path}: line {i + 2} has {len(r)} fields, the header has {len(header)}")
+        rec = {}
+        for k, v in zip(header, r):
+            if k in SAMPLE_TEXT:
+                rec[k] = v
+            elif k == "accepted":
+                rec[k] = v.strip() in ("1", "True", "true")
+            else:
+                try:
+                    rec[k] = float(v)
+                except ValueError:
+                    raise ValueError(f"{path}: line {i + 2}: {k} is not a number: {v!r}") from None
+        out.append(rec)
+    return out
+
+
 class MissionLog:
     """The mission's JSON-lines log (what :class:`~.mission.Mission` takes as ``log``), which also tells
     observers about each record it writes (``observers``: callables (record) -> None, called in the writer's
