@@ -24,12 +24,12 @@ first K missions of the default strategy on the IQ-level twin (pn_sounder in a r
 reading-level results hold.
 
 ``calibration``: the two-altitude calibration flight over a transmitter at a known position (core/calibration.py):
-``plan`` writes its waypoints as a QGC WPL 110 mission file, ``fit`` fits a flown record or an app's samples.csv (the pattern above the
-shared flights' altitudes, and whether the shadowing is the same at both altitudes), ``twin`` flies the plan on
-the reading-level twin and fits that.
+``plan`` writes its waypoints as a QGC WPL 110 mission file, ``fit`` fits a flown record or an app's samples.csv
+(the pattern above the shared flights' altitudes, and whether the shadowing is the same at both altitudes),
+``twin`` flies the plan on the reading-level twin and fits that.
 
-offline and closed-loop write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables, once the whole
-run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
+offline and closed-loop write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables,
+once the whole run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
 (exit 0): the worker processes ended, no result file written (nothing half-written either).
 """
 from __future__ import annotations
