@@ -29,8 +29,8 @@ reading-level results hold.
 ``twin`` flies the plan on the reading-level twin and fits that.
 
 offline and closed-loop write JSON ({"results": [...], "summary": {...}}) and, with ``--md``, Markdown tables,
-once the whole run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and cleanly
-(exit 0): the worker processes ended, no result file written (nothing half-written either).
+once the whole run is done (each file whole, or not at all). Ctrl-C, SIGTERM and SIGHUP stop a run at once and
+cleanly (exit 0): the worker processes ended, no result file written (nothing half-written either).
 """
 from __future__ import annotations
 
