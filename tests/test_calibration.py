@@ -13,6 +13,7 @@ from pymavlink import mavwp
 
 from afar_blocks.core import calibration as C
 from afar_blocks.core.field import AFAR_FIELD
+from afar_blocks.core.pathloss import ElevationPattern
 from afar_blocks.sim.channel import GaussianField
 
 REPO = Path(__file__).resolve().parents[1]
@@ -66,8 +67,8 @@ def _synthetic_flight(shared: bool, seed: int = 5):
     rng = np.random.default_rng(seed)
     low = GaussianField(5.0, 30.0, rng, origin=(-200.0, -200.0))
     high = low if shared else GaussianField(5.0, 30.0, rng, origin=(-200.0, -200.0))
-    knots = np.asarray(C.PATTERN_KNOTS_DEG)
     true_gain = np.array([-3.0, -2.0, -1.0, 0.0, 0.0, -1.0, -4.0, -12.0, -18.0, -21.0])
+    pattern = ElevationPattern(C.PATTERN_KNOTS_DEG, tuple(true_gain))   # the map's own interpolation
     wps = C.two_altitude_plan(*F.to_latlon(150.0, 150.0))
     out, t = [], 0.0
     for a, b in zip(wps[:-1], wps[1:]):
@@ -81,7 +82,7 @@ def _synthetic_flight(shared: bool, seed: int = 5):
             d = math.sqrt(horiz ** 2 + (h - 1.5) ** 2)
             el = math.degrees(math.atan2(h - 1.5, horiz))
             sh = (low if h < 70 else high).values(np.array([e]), np.array([n]))[0]
-            p = 40.0 - 25.0 * math.log10(d) + float(np.interp(el, knots, true_gain)) + sh + rng.normal(0, 1.0)
+            p = 40.0 - 25.0 * math.log10(d) + float(pattern(math.radians(el))) + sh + rng.normal(0, 1.0)
             lat, lon = F.to_latlon(e, n)
             t += 1.0
             out.append({"lat": float(lat), "lon": float(lon), "alt_m": h, "power_db": p, "t_end": t,
@@ -94,8 +95,8 @@ def test_the_analysis_tells_a_field_over_the_ground_from_one_per_altitude():
     over the same ground agree across altitudes about as well as on a revisit (5 dB of field against 1 dB white:
     at most 25 / 26 = 0.96, less what the fit absorbs); with a field of its own at each altitude they do not.
     Over 30 draws of this flight (seeds 1..30) the ratio across / same ran 0.69..1.03 with one field and
-    -0.39..0.40 with two, so 0.6 and 0.45 split them; the exponent came within 1.7 and the null's knots within
-    3.0 of their standard errors (the generalised least squares' own, 4 dB per knot here: one cross cannot
+    -0.39..0.39 with two, so 0.6 and 0.45 split them; the exponent came within 1.7 and the null's knots within
+    3.0 of their standard errors (the generalised least squares' own, 2.5..3.7 dB per knot here: one cross cannot
     pin the null better under 5-dB shadowing over 30 m)."""
     truth = F.to_latlon(150.0, 150.0)
     res = {}

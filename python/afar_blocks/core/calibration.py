@@ -26,8 +26,9 @@ import math
 import numpy as np
 
 from .field import AFAR_FIELD, Field
+from .pathloss import AFAR_PATTERN_KNOTS_DEG, ElevationPattern, exp_corr, geometry
 
-PATTERN_KNOTS_DEG = tuple(float(k) for k in range(0, 91, 10))
+PATTERN_KNOTS_DEG = AFAR_PATTERN_KNOTS_DEG   # the map's knots, so a fitted pattern is a map's ``pattern``
 PATTERN_REF_DEG = 40.0          # the pattern's 0 dB, as the map's calibration (core/pathloss.py)
 
 
@@ -92,15 +93,8 @@ def write_qgc_wpl(path, waypoints, home, speed_mps: float = 5.0) -> None:
 
 
 def _hat(el_deg, knots=PATTERN_KNOTS_DEG):
-    """Piecewise-linear (hat) basis over the knots: (N, K)."""
-    k = np.asarray(knots, float)
-    x = np.clip(np.asarray(el_deg, float), k[0], k[-1])
-    j = np.clip(np.searchsorted(k, x, side="right") - 1, 0, k.size - 2)
-    w = (x - k[j]) / (k[j + 1] - k[j])
-    H = np.zeros((x.size, k.size))
-    H[np.arange(x.size), j] = 1.0 - w
-    H[np.arange(x.size), j + 1] = w
-    return H
+    """The map's interpolation basis of the pattern's knots at these elevations (ElevationPattern.basis): (N, K)."""
+    return ElevationPattern(tuple(knots), tuple(0.0 for _ in knots)).basis(np.radians(el_deg))
 
 
 def _pairs(e, n, t, band, match_m, min_dt_s):
@@ -160,9 +154,8 @@ def analyse_two_altitude(samples, truth, field: Field = AFAR_FIELD, tx_h_m: floa
     keep = np.isin(band, top)
     e, n, h, y, t, band = e[keep], n[keep], h[keep], y[keep], t[keep], band[keep]
     te, tn = (float(v) for v in f.to_en(*truth))
-    horiz = np.hypot(e - te, n - tn)
-    d = np.sqrt(horiz ** 2 + (h - tx_h_m) ** 2)
-    el = np.degrees(np.arctan2(h - tx_h_m, horiz))
+    _, d, el = (v[0] for v in geometry(te, tn, e, n, h, tx_h_m))
+    el = np.degrees(el)
     knots = np.asarray(PATTERN_KNOTS_DEG)
     H = _hat(el)
     ref = int(np.flatnonzero(knots == PATTERN_REF_DEG)[0])
@@ -173,8 +166,7 @@ def analyse_two_altitude(samples, truth, field: Field = AFAR_FIELD, tx_h_m: floa
     # (a revisit at the other altitude is tens of metres away, so the fit does not assume the premise the
     # coherence tests): along one pass the samples are far from independent, and the standard errors say so
     P = np.column_stack([e, n, h])
-    D = np.sqrt(np.maximum(((P[:, None, :] - P[None, :, :]) ** 2).sum(-1), 0.0))
-    K = shadow_db ** 2 * np.exp(-D / corr_m) + white_db ** 2 * np.eye(y.size)
+    K = shadow_db ** 2 * exp_corr(P, P, corr_m) + white_db ** 2 * np.eye(y.size)
     L = np.linalg.cholesky(K)
     Xw = np.linalg.solve(L, X)
     yw = np.linalg.solve(L, y)
