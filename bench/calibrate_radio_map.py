@@ -11,7 +11,7 @@ of the four testbed flights:
 3. ``--select``: the default preset's (sig_s, corr_m, sig_e) chosen by localization error, leave-one-flight-out
    (the pattern fitted without the held-out flight, the hyperparameters chosen on the other three, the
    held-out flight's error at 180 and 600 s reported), by each rule of ``PROTOCOLS``: how the rule alone moves
-   the held-out figure with three training flights. Slow (~9 min with ``--jobs 2``).
+   the held-out figure with three training flights. Slow (~5 min with ``--jobs 2``).
 
     .venv/bin/python bench/calibrate_radio_map.py [--select [--jobs 2]] [-o out/bench/radio_map_calibration.json]
 """
@@ -164,10 +164,9 @@ PROTOCOLS = {
 }
 
 
-def _select_errors(held, pattern_db, name, marks):
+def _select_errors(held, pattern_db, name, rec, marks):
     """The error (m) of ``name``'s record at each mark, for every grid point, with ``held``'s LOFO pattern."""
     import threadpoolctl
-    rec = flightlog.read_flight(testbed_dir() / f"{name}.csv")
     pat = {"knots_deg": list(KNOTS), "gain_db": list(pattern_db)}
     out = {}
     with threadpoolctl.threadpool_limits(1):
@@ -185,7 +184,8 @@ def select(recs, names, lofo_patterns, marks=SELECT_MARKS, jobs=1):
     processes) and shared by the rules."""
     from joblib import Parallel, delayed
     marks = tuple(sorted(set(int(m) for m in marks) | {180, 600}))
-    runs = Parallel(n_jobs=jobs)(delayed(_select_errors)(h, lofo_patterns[h], n, marks) for h in names for n in names)
+    runs = Parallel(n_jobs=jobs)(delayed(_select_errors)(h, lofo_patterns[h], n, recs[n], marks)
+                                 for h in names for n in names)
     table = {(h, g, n): errs for h, n, out in runs for g, errs in out.items()}
     res = {}
     for proto, (_, agg, pmarks) in PROTOCOLS.items():
